@@ -1,0 +1,37 @@
+//! Argument structs and dispatch for every subcommand.
+
+use clap::{Parser, Subcommand};
+
+pub mod trace;
+
+/// What a subcommand concluded, mapped to the exit code by `main`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outcome {
+    /// Exit 0.
+    Ok,
+    /// Exit 1: the chip rejects the network.
+    Rejected,
+}
+
+/// neurochip: map, simulate and compare spiking networks on neuromorphic chips.
+#[derive(Debug, Parser)]
+#[command(name = "neurochip", version, about)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Event-camera recordings: info, convert, frames.
+    Trace(trace::TraceArgs),
+    /// Synthesise table-tennis ball flights as events with ground truth.
+    Synth(trace::SynthArgs),
+}
+
+pub fn dispatch(cli: Cli) -> anyhow::Result<Outcome> {
+    match cli.command {
+        Command::Trace(a) => trace::run_trace(a),
+        Command::Synth(a) => trace::run_synth(a),
+    }
+}

@@ -1,0 +1,4 @@
+//! neurochip: a cycle-approximate simulator of neuromorphic chips.
+#![warn(missing_docs)]
+
+pub mod trace;

@@ -1,0 +1,1 @@
+//! Event-camera recordings: readers, writers, framing, synthetic flights.
