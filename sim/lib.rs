@@ -1,4 +1,6 @@
 //! neurochip: a cycle-approximate simulator of neuromorphic chips.
 #![warn(missing_docs)]
 
+pub mod config;
+pub mod model;
 pub mod trace;
