@@ -1,6 +1,7 @@
 //! neurochip: a cycle-approximate simulator of neuromorphic chips.
 #![warn(missing_docs)]
 
+pub mod chip;
 pub mod config;
 pub mod model;
 pub mod trace;

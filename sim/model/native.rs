@@ -395,19 +395,20 @@ fn parse_neuron(ck: &Checker, key: &str, n: &RawNeuron) -> Result<Neuron, Config
         ("act_bits", n.act_bits.is_some()),
         ("act_step", n.act_step.is_some()),
     ];
-    let allowed: &[&str] =
-        match n.kind.as_str() {
-            "none" => &[],
-            "if" | "multi_spike_if" => &["threshold", "reset", "min_v"],
-            "lif" => &["du", "dv", "vth", "bias_mant", "bias_exp"],
-            "akida" => &["act_bits", "act_step", "threshold"],
-            other => return Err(ck.err(
+    let allowed: &[&str] = match n.kind.as_str() {
+        "none" => &[],
+        "if" | "multi_spike_if" => &["threshold", "reset", "min_v"],
+        "lif" => &["du", "dv", "vth", "bias_mant", "bias_exp"],
+        "akida" => &["act_bits", "act_step", "threshold"],
+        other => {
+            return Err(ck.err(
                 k("kind"),
                 format!(
                     "unknown neuron kind `{other}` (expected none, if, multi_spike_if, lif, akida)"
                 ),
-            )),
-        };
+            ))
+        }
+    };
     for (name, is) in given {
         if is && !allowed.contains(&name) {
             return Err(ck.err(

@@ -227,36 +227,37 @@ pub fn attach(
             Some(s) => s.get(&wname)?,
             None => None,
         };
-        let weight =
-            match (from_file, seed_used) {
-                (Some(t), _) => {
-                    let numel: usize = t.shape.iter().product();
-                    let want: usize = shape.iter().product();
-                    if t.shape != shape && !(numel == want && t.shape.len() != shape.len()) {
-                        return Err(werr(
-                            file.unwrap_or(model_file),
-                            format!(
-                                "array `{wname}` has shape {:?}, layer `{}` needs {:?}",
-                                t.shape, layer.name, shape
-                            ),
-                        ));
-                    }
-                    Tensor {
-                        shape: shape.clone(),
-                        data: t.data,
-                    }
+        let weight = match (from_file, seed_used) {
+            (Some(t), _) => {
+                let numel: usize = t.shape.iter().product();
+                let want: usize = shape.iter().product();
+                if t.shape != shape && !(numel == want && t.shape.len() != shape.len()) {
+                    return Err(werr(
+                        file.unwrap_or(model_file),
+                        format!(
+                            "array `{wname}` has shape {:?}, layer `{}` needs {:?}",
+                            t.shape, layer.name, shape
+                        ),
+                    ));
                 }
-                (None, Some(s)) => {
-                    drew = true;
-                    random_tensor(s, i, 0, &shape, fan_in)
+                Tensor {
+                    shape: shape.clone(),
+                    data: t.data,
                 }
-                (None, None) => return Err(werr(
+            }
+            (None, Some(s)) => {
+                drew = true;
+                random_tensor(s, i, 0, &shape, fan_in)
+            }
+            (None, None) => {
+                return Err(werr(
                     file.unwrap_or(model_file),
                     format!(
                         "array `{wname}` is missing and the model gives no seed for random weights"
                     ),
-                )),
-            };
+                ))
+            }
+        };
         layer.weight = Some(weight);
         if has_bias(layer) {
             let from_file = match source.as_mut() {

@@ -1,0 +1,405 @@
+//! Chip descriptions: the `chips/*.toml` schema, its validation and units.
+//!
+//! A chip file is read into raw serde structs (`deny_unknown_fields` everywhere, so a
+//! misspelt limit is an error, not a silently ignored key) and validated into a
+//! [`ChipSpec`]. Units are in every key name (`_ns`, `_pj`, `_mw`, `_words`, `_bits`). Each
+//! chip belongs to one [`Family`], whose section (`[dynapcnn]`, `[akida]`, `[loihi]`)
+//! carries the family's resources and rules.
+//!
+//! This module knows nothing of networks or events.
+
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+
+use crate::config::{self, Checker, ConfigError};
+
+mod raw;
+
+/// Schema version this build reads.
+pub const SCHEMA_VERSION: u32 = 1;
+
+/// How the engine advances time on this chip.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TimingMode {
+    /// Events processed as they arrive, no clock (DynapCNN / Speck).
+    Asynchronous,
+    /// Event processing layer by layer through the NPs (Akida).
+    LayerSequential,
+    /// Every core finishes its step, then a mesh-wide barrier (Loihi).
+    TimeStepped,
+}
+
+/// Mesh geometry: nodes (tiles) on a grid, several cores per node.
+#[derive(Debug, Clone, Serialize)]
+pub struct Mesh {
+    /// Nodes per row.
+    pub columns: usize,
+    /// Rows of nodes.
+    pub rows: usize,
+    /// Cores sharing one node (router).
+    pub cores_per_node: usize,
+    /// Routing algorithm name (`xy`: dimension order, X first).
+    pub routing: String,
+}
+
+impl Mesh {
+    /// Mesh coordinates `(x, y)` of core `id`.
+    pub fn coords(&self, id: usize) -> (usize, usize) {
+        let node = id / self.cores_per_node;
+        (node % self.columns, node / self.columns)
+    }
+    /// Hops between two cores under dimension-order routing.
+    pub fn hops(&self, a: usize, b: usize) -> usize {
+        let (ax, ay) = self.coords(a);
+        let (bx, by) = self.coords(b);
+        ax.abs_diff(bx) + ay.abs_diff(by)
+    }
+}
+
+/// Bit widths of the datapath.
+#[derive(Debug, Clone, Serialize)]
+pub struct Quantization {
+    /// Largest weight width, bits.
+    pub weight_bits: u32,
+    /// Whether weights are signed.
+    pub weight_signed: bool,
+    /// Neuron state width, bits.
+    pub state_bits: u32,
+    /// Activation (spike payload) width, bits; 1 = binary spikes.
+    pub activation_bits: u32,
+}
+
+/// Timing constants (ns unless the name says otherwise).
+#[derive(Debug, Clone, Serialize)]
+pub struct Timing {
+    /// How time advances.
+    pub mode: TimingMode,
+    /// One synaptic operation.
+    pub synop_ns: f64,
+    /// One neuron update.
+    pub neuron_update_ns: f64,
+    /// Generating one output spike.
+    pub spike_ns: f64,
+    /// Receiving one message at a core.
+    pub message_in_ns: f64,
+    /// Sending one message from a core.
+    pub message_out_ns: f64,
+    /// One mesh hop east-west.
+    pub hop_ew_ns: f64,
+    /// One mesh hop north-south.
+    pub hop_ns_ns: f64,
+    /// Barrier cost by tiles in use: `(up to tiles, ns)`, ascending.
+    pub barrier_ns: Vec<(usize, f64)>,
+    /// Clock of the NPs, MHz (Akida's inference clock counter), 0 if not clocked.
+    pub clock_mhz: f64,
+    /// Ceiling of synaptic operations per second per core (0 = none).
+    pub max_synops_per_s_per_core: f64,
+}
+
+impl Timing {
+    /// Barrier time for `tiles` tiles in use.
+    pub fn barrier_for(&self, tiles: usize) -> f64 {
+        self.barrier_ns
+            .iter()
+            .find(|(upto, _)| tiles <= *upto)
+            .or(self.barrier_ns.last())
+            .map(|b| b.1)
+            .unwrap_or(0.0)
+    }
+}
+
+/// Energy constants (pJ per operation, mW static).
+#[derive(Debug, Clone, Serialize)]
+pub struct Energy {
+    /// One synaptic operation.
+    pub synop_pj: f64,
+    /// One neuron update.
+    pub neuron_update_pj: f64,
+    /// One output spike.
+    pub spike_pj: f64,
+    /// One message sent between cores.
+    pub message_pj: f64,
+    /// One hop east-west.
+    pub hop_ew_pj: f64,
+    /// One hop north-south.
+    pub hop_ns_pj: f64,
+    /// Static (leakage and idle) power.
+    pub static_mw: f64,
+}
+
+/// Which layer and neuron kinds a chip runs.
+#[derive(Debug, Clone, Serialize)]
+pub struct Support {
+    /// Layer kinds (`conv2d`, `linear`, ...; see `model::Layer::kind`).
+    pub layers: Vec<String>,
+    /// Neuron kinds (`if`, `multi_spike_if`, `lif`, `akida`, `none`).
+    pub neurons: Vec<String>,
+}
+
+/// One DynapCNN / Speck core's memories.
+#[derive(Debug, Clone, Serialize)]
+pub struct DynapCore {
+    /// Core id.
+    pub id: usize,
+    /// Kernel (weight) memory, words.
+    pub kernel_memory_words: u64,
+    /// Neuron state memory, words.
+    pub neuron_memory_words: u64,
+    /// Bias memory, words.
+    pub bias_memory_words: u64,
+}
+
+/// DynapCNN / Speck family rules.
+#[derive(Debug, Clone, Serialize)]
+pub struct Dynapcnn {
+    /// The cores, in id order.
+    pub cores: Vec<DynapCore>,
+    /// Largest input `[height, width]`.
+    pub max_input_hw: [usize; 2],
+    /// Largest output feature map `[height, width]` of a core (before pooling).
+    pub max_output_hw: [usize; 2],
+    /// Largest channel count in or out of a core.
+    pub max_channels: usize,
+    /// Largest kernel side.
+    pub max_kernel: usize,
+    /// Allowed strides.
+    pub strides: Vec<usize>,
+    /// Largest padding.
+    pub max_padding: usize,
+    /// Allowed sum-pooling sizes.
+    pub pool_sizes: Vec<usize>,
+    /// Destination layers per layer.
+    pub max_destinations: usize,
+    /// Channels of the first layer's (DVS) input.
+    pub max_input_channels: usize,
+}
+
+/// Akida NP roles.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NpType {
+    /// Convolutional NP type 1.
+    Cnp1,
+    /// Convolutional NP type 2.
+    Cnp2,
+    /// Fully-connected NP, weights in external memory.
+    Fnp2,
+    /// Fully-connected NP, weights on chip.
+    Fnp3,
+}
+
+impl NpType {
+    /// Lower-case name.
+    pub fn name(self) -> &'static str {
+        match self {
+            NpType::Cnp1 => "cnp1",
+            NpType::Cnp2 => "cnp2",
+            NpType::Fnp2 => "fnp2",
+            NpType::Fnp3 => "fnp3",
+        }
+    }
+}
+
+/// One Akida NP slot.
+#[derive(Debug, Clone, Serialize)]
+pub struct Np {
+    /// NP index (mesh position = index / 4 nodes).
+    pub id: usize,
+    /// Roles this NP can take.
+    pub types: Vec<NpType>,
+}
+
+/// Akida 1.0 family rules (`hardware/1.0_hw_constraints`).
+#[derive(Debug, Clone, Serialize)]
+pub struct Akida {
+    /// Usable NPs (HRC excluded), in mesh order.
+    pub nps: Vec<Np>,
+    /// HRC kernel sizes.
+    pub hrc_kernels: Vec<usize>,
+    /// HRC largest stride.
+    pub hrc_max_stride: usize,
+    /// HRC input channel counts.
+    pub hrc_input_channels: Vec<usize>,
+    /// HRC smallest input side.
+    pub hrc_min_input: usize,
+    /// HRC largest input width (second dimension).
+    pub hrc_max_input_width: usize,
+    /// HRC filter limits: `(input channels, kernel, max filters)`.
+    pub hrc_max_filters: Vec<(usize, usize, usize)>,
+    /// HRC max-pool sizes `[h, w]`.
+    pub hrc_pool_sizes: Vec<[usize; 2]>,
+    /// HRC weight bits.
+    pub hrc_weight_bits: u32,
+    /// CNP kernel sizes.
+    pub cnp_kernels: Vec<usize>,
+    /// CNP strides.
+    pub cnp_strides: Vec<usize>,
+    /// CNP weight bit widths.
+    pub cnp_weight_bits: Vec<u32>,
+    /// Filter (weight) memory per CNP, bits.
+    pub cnp_weight_memory_bits: u64,
+    /// FNP largest flattened input.
+    pub fnp_max_inputs: usize,
+    /// FNP weight bit widths.
+    pub fnp_weight_bits: Vec<u32>,
+    /// Weight memory of one FNP3, bits.
+    pub fnp3_weight_memory_bits: u64,
+    /// Output activation bit widths.
+    pub act_bits: Vec<u32>,
+    /// Largest activation width an FNP accepts as input.
+    pub fnp_max_input_bits: u32,
+}
+
+/// Loihi family per-core resources and synapse encoding.
+#[derive(Debug, Clone, Serialize)]
+pub struct Loihi {
+    /// Neuro cores.
+    pub cores: usize,
+    /// Compartments (neurons) per core.
+    pub neurons_per_core: usize,
+    /// Synapse memory words per core.
+    pub synapse_memory_words: u64,
+    /// Bits per synapse memory word.
+    pub synapse_word_bits: u64,
+    /// Input axons per core.
+    pub input_axons: usize,
+    /// Output axons (fan-out edges) per core.
+    pub output_axons: usize,
+    /// Largest weight width.
+    pub max_weight_bits: u32,
+    /// Delay field bits per synapse.
+    pub delay_bits: u64,
+    /// Tag bits per synapse.
+    pub tag_bits: u64,
+    /// Index bits per synapse in sparse storage.
+    pub index_bits: u64,
+    /// Header bits of one axon's synapse block.
+    pub block_header_bits: u64,
+}
+
+/// The family a chip belongs to, with its section.
+#[derive(Debug, Clone, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Family {
+    /// SynSense DynapCNN / Speck.
+    Dynapcnn(Dynapcnn),
+    /// BrainChip Akida 1.0.
+    Akida(Akida),
+    /// Intel Loihi / Loihi 2.
+    Loihi(Loihi),
+}
+
+impl Family {
+    /// Family name as written in chip files.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Family::Dynapcnn(_) => "dynapcnn",
+            Family::Akida(_) => "akida",
+            Family::Loihi(_) => "loihi",
+        }
+    }
+}
+
+/// A checked chip description.
+#[derive(Debug, Clone, Serialize)]
+pub struct ChipSpec {
+    /// Chip name (`speck2f`).
+    pub name: String,
+    /// File it came from.
+    pub source: PathBuf,
+    /// Vendor.
+    pub vendor: String,
+    /// One line for `neurochip chips`.
+    pub description: String,
+    /// Mesh geometry.
+    pub mesh: Mesh,
+    /// Datapath widths.
+    pub quantization: Quantization,
+    /// Supported layer and neuron kinds.
+    pub support: Support,
+    /// Timing constants.
+    pub timing: Timing,
+    /// Energy constants.
+    pub energy: Energy,
+    /// Family section.
+    pub family: Family,
+}
+
+impl ChipSpec {
+    /// Number of cores (DynapCNN cores, Akida NPs, Loihi neuro cores).
+    pub fn core_count(&self) -> usize {
+        match &self.family {
+            Family::Dynapcnn(d) => d.cores.len(),
+            Family::Akida(a) => a.nps.len(),
+            Family::Loihi(l) => l.cores,
+        }
+    }
+}
+
+/// Directory of the shipped chip files, used when `chips/NAME.toml` is not found
+/// relative to the working directory.
+pub fn shipped_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("chips")
+}
+
+/// Resolves `--chip NAME`: a path if it looks like one, else `chips/NAME.toml` in the
+/// working directory, else in the shipped directory.
+pub fn resolve(name: &str) -> PathBuf {
+    let p = Path::new(name);
+    if name.ends_with(".toml") || name.contains('/') || name.contains('\\') {
+        return p.to_path_buf();
+    }
+    let local = Path::new("chips").join(format!("{name}.toml"));
+    if local.exists() {
+        return local;
+    }
+    shipped_dir().join(format!("{name}.toml"))
+}
+
+/// Loads and validates a chip file by name or path.
+pub fn load(name: &str) -> Result<ChipSpec, ConfigError> {
+    let path = resolve(name);
+    if !path.exists() {
+        let known = list_shipped().join(", ");
+        return Err(ConfigError {
+            file: path.clone(),
+            line: None,
+            key: String::new(),
+            reason: format!("no such chip file (shipped chips: {known})"),
+        });
+    }
+    load_path(&path)
+}
+
+/// Loads and validates the chip file at `path`.
+pub fn load_path(path: &Path) -> Result<ChipSpec, ConfigError> {
+    let text = config::read_text(path)?;
+    from_str(path, &text)
+}
+
+/// Validates chip-file text read from `path`.
+pub fn from_str(path: &Path, text: &str) -> Result<ChipSpec, ConfigError> {
+    let raw: raw::RawChip = config::parse(path, text)?;
+    raw::check(raw, &Checker::new(path, text), path)
+}
+
+/// Names of the shipped chip files, sorted.
+pub fn list_shipped() -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(shipped_dir())
+        .map(|rd| {
+            rd.filter_map(|e| e.ok())
+                .filter_map(|e| {
+                    let p = e.path();
+                    if p.extension()? != "toml" {
+                        return None;
+                    }
+                    Some(p.file_stem()?.to_string_lossy().into_owned())
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    names.sort();
+    names
+}
