@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod map;
 pub mod trace;
 
 /// What a subcommand concluded, mapped to the exit code by `main`.
@@ -23,6 +24,10 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// List the shipped chips and their key limits.
+    Chips(map::ChipsArgs),
+    /// Place a network onto a chip, or list every constraint it violates.
+    Map(map::MapArgs),
     /// Event-camera recordings: info, convert, frames.
     Trace(trace::TraceArgs),
     /// Synthesise table-tennis ball flights as events with ground truth.
@@ -31,6 +36,8 @@ pub enum Command {
 
 pub fn dispatch(cli: Cli) -> anyhow::Result<Outcome> {
     match cli.command {
+        Command::Chips(a) => map::run_chips(a),
+        Command::Map(a) => map::run_map(a),
         Command::Trace(a) => trace::run_trace(a),
         Command::Synth(a) => trace::run_synth(a),
     }

@@ -3,5 +3,6 @@
 
 pub mod chip;
 pub mod config;
+pub mod map;
 pub mod model;
 pub mod trace;

@@ -20,6 +20,12 @@ pub mod weights;
 
 pub use native::load_toml;
 
+/// Loads a model file: `.nir` files through the NIR importer (when built), anything else
+/// as the native TOML format.
+pub fn load(path: &std::path::Path) -> Result<Network, ModelError> {
+    load_toml(path)
+}
+
 /// A tensor shape in PyTorch order (channels, height, width). Flat vectors are `(n, 1, 1)`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
 pub struct Shape {

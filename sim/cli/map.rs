@@ -1,0 +1,268 @@
+//! `neurochip map` and `neurochip chips`.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+
+use super::Outcome;
+use neurochip::chip::{self, ChipSpec, Family};
+use neurochip::map::{self, AkidaMode, MapOptions, Placement};
+use neurochip::model;
+
+/// The shipped ball models and the chip each was designed for: the default job.
+pub const DEFAULT_PAIRS: &[(&str, &str)] = &[
+    ("speck2f", "models/ball-dynapcnn.toml"),
+    ("akd1000", "models/ball-akida.toml"),
+    ("loihi2", "models/ball-loihi2.toml"),
+];
+
+/// Arguments of `neurochip map`.
+#[derive(Debug, clap::Args)]
+pub struct MapArgs {
+    /// Chip name (`chips/NAME.toml`) or path to a chip file. Without --chip and --model,
+    /// maps the shipped ball models onto their chips.
+    #[arg(long)]
+    pub chip: Option<String>,
+    /// Model file (`.toml` native format or `.nir`).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Akida mapping mode.
+    #[arg(long, value_parser = ["minimal", "all-nps"], default_value = "all-nps")]
+    pub akida_mode: String,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Arguments of `neurochip chips`.
+#[derive(Debug, clap::Args)]
+pub struct ChipsArgs {
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Resolves a model path: as given, else relative to the shipped repository.
+pub fn resolve_model(p: &std::path::Path) -> PathBuf {
+    if p.exists() || p.is_absolute() {
+        return p.to_path_buf();
+    }
+    let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(p);
+    if shipped.exists() {
+        shipped
+    } else {
+        p.to_path_buf()
+    }
+}
+
+/// Loads a chip by name or path, with context for the error chain.
+pub fn load_chip(name: &str) -> anyhow::Result<ChipSpec> {
+    chip::load(name).with_context(|| format!("cannot load chip `{name}`"))
+}
+
+/// Loads a model file, with context for the error chain.
+pub fn load_model(p: &std::path::Path) -> anyhow::Result<model::Network> {
+    let path = resolve_model(p);
+    model::load(&path).with_context(|| format!("cannot load model `{}`", p.display()))
+}
+
+pub fn run_map(a: MapArgs) -> anyhow::Result<Outcome> {
+    let opts = MapOptions {
+        akida_mode: if a.akida_mode == "minimal" {
+            AkidaMode::Minimal
+        } else {
+            AkidaMode::AllNps
+        },
+    };
+    let pairs: Vec<(String, PathBuf)> = match (&a.chip, &a.model) {
+        (Some(c), Some(m)) => vec![(c.clone(), m.clone())],
+        (None, None) => DEFAULT_PAIRS
+            .iter()
+            .map(|(c, m)| (c.to_string(), PathBuf::from(m)))
+            .collect(),
+        _ => anyhow::bail!(
+            "give both --chip and --model, or neither (to map the shipped ball models)"
+        ),
+    };
+    let mut placements = Vec::new();
+    for (c, m) in &pairs {
+        let chip = load_chip(c)?;
+        let net = load_model(m)?;
+        placements.push(map::map(&chip, &net, &opts));
+    }
+    if a.json {
+        let text = if placements.len() == 1 {
+            serde_json::to_string_pretty(&placements[0])?
+        } else {
+            serde_json::to_string_pretty(&placements)?
+        };
+        println!("{text}");
+    } else {
+        for p in &placements {
+            print!("{}", table(p));
+        }
+    }
+    Ok(if placements.iter().all(|p| p.ok) {
+        Outcome::Ok
+    } else {
+        Outcome::Rejected
+    })
+}
+
+fn opt<T: std::fmt::Display>(v: &Option<T>) -> String {
+    v.as_ref()
+        .map(|x| x.to_string())
+        .unwrap_or_else(|| "-".into())
+}
+
+fn cores_text(c: &[usize]) -> String {
+    if c.len() > 6 {
+        format!("{} cores from {}", c.len(), c[0])
+    } else {
+        c.iter()
+            .map(|x| x.to_string())
+            .collect::<Vec<_>>()
+            .join(",")
+    }
+}
+
+/// The placement as a table for people.
+pub fn table(p: &Placement) -> String {
+    let mut s = String::new();
+    let verdict = if p.ok { "maps" } else { "REJECTED" };
+    let mode = p
+        .mode
+        .as_ref()
+        .map(|m| format!(" (mode {m})"))
+        .unwrap_or_default();
+    s += &format!("{} on {}{}: {}\n", p.model, p.chip, mode, verdict);
+    s += &format!(
+        "  {:<10} {:<8} {:<16} {:>8} {:>8} {:>8} {:>6} {:>10} {:>7}  {}\n",
+        "layer",
+        "kind",
+        "cores",
+        "neurons",
+        "kernel",
+        "neuron",
+        "bias",
+        "syn_words",
+        "axons",
+        "units"
+    );
+    for l in &p.layers {
+        if l.kind == "flatten" && l.cores.is_empty() {
+            continue;
+        }
+        let units = if l.np_types.is_empty() {
+            String::new()
+        } else {
+            let mut u = l.np_types.clone();
+            u.dedup();
+            format!("{} x{}", u.join("+"), l.np_types.len())
+        };
+        s += &format!(
+            "  {:<10} {:<8} {:<16} {:>8} {:>8} {:>8} {:>6} {:>10} {:>7}  {}\n",
+            l.name,
+            l.kind,
+            cores_text(&l.cores),
+            l.neurons,
+            opt(&l.kernel_memory),
+            opt(&l.neuron_memory),
+            opt(&l.bias_memory),
+            opt(&l.synapse_memory_words),
+            opt(&l.input_axons),
+            units
+        );
+    }
+    let r = &p.resources;
+    s += &format!("  cores used: {}", r.cores);
+    if let Some(n) = r.nps {
+        s += &format!(", NPs: {n} (+ HRC)");
+    }
+    if let Some(by) = &r.nps_by_type {
+        let parts: Vec<String> = by.iter().map(|(k, v)| format!("{k} {v}")).collect();
+        s += &format!(" [{}]", parts.join(", "));
+    }
+    if let Some(q) = r.sequences {
+        s += &format!(", sequences: {q}");
+    }
+    s += "\n";
+    for h in &r.hops {
+        s += &format!(
+            "  hops {} -> {}: mean {:.2}, max {}\n",
+            h.from, h.to, h.mean, h.max
+        );
+    }
+    for n in &p.notes {
+        s += &format!("  note: {n}\n");
+    }
+    for v in &p.violations {
+        s += &format!("  violation [{}] {}\n", v.constraint, v.message);
+    }
+    s
+}
+
+pub fn run_chips(a: ChipsArgs) -> anyhow::Result<Outcome> {
+    let mut chips = Vec::new();
+    for name in chip::list_shipped() {
+        chips.push(load_chip(&name)?);
+    }
+    if a.json {
+        let rows: Vec<serde_json::Value> = chips
+            .iter()
+            .map(|c| {
+                serde_json::json!({
+                    "name": c.name, "family": c.family.name(), "vendor": c.vendor,
+                    "description": c.description, "cores": c.core_count(),
+                    "timing_mode": c.timing.mode, "weight_bits": c.quantization.weight_bits,
+                    "file": c.source,
+                })
+            })
+            .collect();
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+        return Ok(Outcome::Ok);
+    }
+    println!(
+        "{:<10} {:<9} {:<6} {:<17} {:<6}  key limits",
+        "chip", "family", "cores", "timing", "wbits"
+    );
+    for c in &chips {
+        let limits = match &c.family {
+            Family::Dynapcnn(d) => format!(
+                "kernel mem {}-{} words, neuron mem {}-{} words, input <= {}x{}, kernel <= {}, fan-out <= {}",
+                d.cores.iter().map(|x| x.kernel_memory_words).min().unwrap_or(0),
+                d.cores.iter().map(|x| x.kernel_memory_words).max().unwrap_or(0),
+                d.cores.iter().map(|x| x.neuron_memory_words).min().unwrap_or(0),
+                d.cores.iter().map(|x| x.neuron_memory_words).max().unwrap_or(0),
+                d.max_input_hw[0],
+                d.max_input_hw[1],
+                d.max_kernel,
+                d.max_destinations
+            ),
+            Family::Akida(a) => format!(
+                "{} NPs + HRC ({} FNP3-capable, {} FNP2-capable), FC input <= {}",
+                a.nps.len(),
+                a.nps.iter().filter(|n| n.types.contains(&chip::NpType::Fnp3)).count(),
+                a.nps.iter().filter(|n| n.types.contains(&chip::NpType::Fnp2)).count(),
+                a.fnp_max_inputs
+            ),
+            Family::Loihi(l) => format!(
+                "{} neurons/core, {} synapse words/core, {} input axons/core, {} output axons/core",
+                l.neurons_per_core, l.synapse_memory_words, l.input_axons, l.output_axons
+            ),
+        };
+        println!(
+            "{:<10} {:<9} {:<6} {:<17} {:<6}  {}",
+            c.name,
+            c.family.name(),
+            c.core_count(),
+            serde_json::to_value(c.timing.mode)?
+                .as_str()
+                .unwrap_or("?")
+                .to_string(),
+            c.quantization.weight_bits,
+            limits
+        );
+    }
+    Ok(Outcome::Ok)
+}
