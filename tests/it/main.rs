@@ -1,1 +1,6 @@
 //! Integration tests: one binary, a module per area.
+
+mod bad_input;
+mod common;
+mod map_golden;
+
