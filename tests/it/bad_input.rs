@@ -11,9 +11,19 @@ fn speck_text() -> String {
 fn chip_error(name: &str, text: &str) -> String {
     let d = tempdir(name);
     let p = write(&d, "chip.toml", text);
-    let r = neurochip(&["map", "--chip", p.to_str().unwrap(), "--model", "models/ball-dynapcnn.toml"]);
+    let r = neurochip(&[
+        "map",
+        "--chip",
+        p.to_str().unwrap(),
+        "--model",
+        "models/ball-dynapcnn.toml",
+    ]);
     assert_eq!(r.code, 2, "stdout {}\nstderr {}", r.stdout, r.stderr);
-    assert!(r.stderr.contains("chip.toml"), "error names the file: {}", r.stderr);
+    assert!(
+        r.stderr.contains("chip.toml"),
+        "error names the file: {}",
+        r.stderr
+    );
     assert!(!r.stderr.contains("panicked"), "{}", r.stderr);
     r.stderr
 }
@@ -23,7 +33,11 @@ fn model_error(name: &str, text: &str) -> String {
     let p = write(&d, "model.toml", text);
     let r = neurochip(&["map", "--chip", "speck2f", "--model", p.to_str().unwrap()]);
     assert_eq!(r.code, 2, "stdout {}\nstderr {}", r.stdout, r.stderr);
-    assert!(r.stderr.contains("model.toml"), "error names the file: {}", r.stderr);
+    assert!(
+        r.stderr.contains("model.toml"),
+        "error names the file: {}",
+        r.stderr
+    );
     assert!(!r.stderr.contains("panicked"), "{}", r.stderr);
     r.stderr
 }
@@ -36,7 +50,10 @@ fn line_of(text: &str, needle: &str) -> usize {
 fn malformed_chip_toml() {
     let text = speck_text().replace("rows = 3", "rows = = 3");
     let err = chip_error("malformed", &text);
-    assert!(err.contains(&format!(":{}", line_of(&text, "rows = = 3"))), "{err}");
+    assert!(
+        err.contains(&format!(":{}", line_of(&text, "rows = = 3"))),
+        "{err}"
+    );
 }
 
 #[test]
@@ -44,17 +61,36 @@ fn unknown_chip_key_names_line_and_key() {
     let text = speck_text().replace("max_kernel = 16", "max_kernel = 16\nmax_kernal = 16");
     let err = chip_error("unknown-key", &text);
     assert!(err.contains("max_kernal"), "{err}");
-    assert!(err.contains(&format!(":{}", line_of(&text, "max_kernal"))), "{err}");
+    assert!(
+        err.contains(&format!(":{}", line_of(&text, "max_kernal"))),
+        "{err}"
+    );
 }
 
 #[test]
 fn wrong_type_and_negative_values() {
-    let err = chip_error("wrong-type", &speck_text().replace("max_padding = 7", "max_padding = \"seven\""));
-    assert!(err.contains("max_padding") || err.contains("invalid type"), "{err}");
-    let text = speck_text().replacen("kernel_memory_words = 16384", "kernel_memory_words = -16384", 1);
+    let err = chip_error(
+        "wrong-type",
+        &speck_text().replace("max_padding = 7", "max_padding = \"seven\""),
+    );
+    assert!(
+        err.contains("max_padding") || err.contains("invalid type"),
+        "{err}"
+    );
+    let text = speck_text().replacen(
+        "kernel_memory_words = 16384",
+        "kernel_memory_words = -16384",
+        1,
+    );
     let err = chip_error("negative", &text);
-    assert!(err.contains("dynapcnn.cores[0].kernel_memory_words"), "{err}");
-    assert!(err.contains(&format!(":{}", line_of(&text, "-16384"))), "{err}");
+    assert!(
+        err.contains("dynapcnn.cores[0].kernel_memory_words"),
+        "{err}"
+    );
+    assert!(
+        err.contains(&format!(":{}", line_of(&text, "-16384"))),
+        "{err}"
+    );
 }
 
 #[test]
@@ -63,24 +99,52 @@ fn zero_and_absurd_chip_sizes() {
     let text = loihi.replace("cores = 128 ", "cores = 0 ");
     let d = tempdir("zero-cores");
     let p = write(&d, "chip.toml", &text);
-    let r = neurochip(&["map", "--chip", p.to_str().unwrap(), "--model", "models/ball-loihi2.toml"]);
+    let r = neurochip(&[
+        "map",
+        "--chip",
+        p.to_str().unwrap(),
+        "--model",
+        "models/ball-loihi2.toml",
+    ]);
     assert_eq!(r.code, 2);
     assert!(r.stderr.contains("loihi.cores"), "{}", r.stderr);
-    let err = chip_error("empty-cores", &speck_text().replace("ids = [0, 1, 2]", "ids = []"));
+    let err = chip_error(
+        "empty-cores",
+        &speck_text().replace("ids = [0, 1, 2]", "ids = []"),
+    );
     assert!(err.contains("ids"), "{err}");
-    let err = chip_error("absurd", &speck_text().replace("max_kernel = 16", "max_kernel = 1099511627776"));
+    let err = chip_error(
+        "absurd",
+        &speck_text().replace("max_kernel = 16", "max_kernel = 1099511627776"),
+    );
     assert!(err.contains("max_kernel"), "{err}");
-    let err = chip_error("nan", &speck_text().replace("synop_pj = 10.0", "synop_pj = nan"));
+    let err = chip_error(
+        "nan",
+        &speck_text().replace("synop_pj = 10.0", "synop_pj = nan"),
+    );
     assert!(err.contains("synop_pj"), "{err}");
-    let err = chip_error("family", &speck_text().replace("family = \"dynapcnn\"", "family = \"truenorth\""));
+    let err = chip_error(
+        "family",
+        &speck_text().replace("family = \"dynapcnn\"", "family = \"truenorth\""),
+    );
     assert!(err.contains("truenorth"), "{err}");
 }
 
 #[test]
 fn unknown_chip_name_lists_shipped_chips() {
-    let r = neurochip(&["map", "--chip", "nosuchchip", "--model", "models/ball-dynapcnn.toml"]);
+    let r = neurochip(&[
+        "map",
+        "--chip",
+        "nosuchchip",
+        "--model",
+        "models/ball-dynapcnn.toml",
+    ]);
     assert_eq!(r.code, 2);
-    assert!(r.stderr.contains("speck2f") && r.stderr.contains("nosuchchip"), "{}", r.stderr);
+    assert!(
+        r.stderr.contains("speck2f") && r.stderr.contains("nosuchchip"),
+        "{}",
+        r.stderr
+    );
 }
 
 #[test]
@@ -117,16 +181,28 @@ fn shapes_that_do_not_chain_name_the_layer() {
             "{HEAD}[[layer]]\nname = \"a\"\nkind = \"conv2d\"\nout_channels = 2\nkernel = 3\n[[layer]]\nname = \"b\"\nkind = \"conv2d\"\nout_channels = 2\nkernel = 5\ninputs = [\"input\"]\n[[layer]]\nname = \"c\"\nkind = \"linear\"\nout_features = 2\ninputs = [\"a\", \"b\"]\n"
         ),
     );
-    assert!(err.contains("`c`") && err.contains("different shapes"), "{err}");
+    assert!(
+        err.contains("`c`") && err.contains("different shapes"),
+        "{err}"
+    );
 }
 
 #[test]
 fn bad_model_keys_and_references() {
-    let err = model_error("kind", &format!("{HEAD}[[layer]]\nname = \"c\"\nkind = \"conv3d\"\n"));
+    let err = model_error(
+        "kind",
+        &format!("{HEAD}[[layer]]\nname = \"c\"\nkind = \"conv3d\"\n"),
+    );
     assert!(err.contains("conv3d"), "{err}");
-    let err = model_error("ref", &format!("{HEAD}[[layer]]\nname = \"c\"\nkind = \"flatten\"\ninputs = [\"nope\"]\n"));
+    let err = model_error(
+        "ref",
+        &format!("{HEAD}[[layer]]\nname = \"c\"\nkind = \"flatten\"\ninputs = [\"nope\"]\n"),
+    );
     assert!(err.contains("nope"), "{err}");
-    let err = model_error("typo", &format!("{HEAD}[[layer]]\nname = \"c\"\nkind = \"linear\"\nout_feature = 3\n"));
+    let err = model_error(
+        "typo",
+        &format!("{HEAD}[[layer]]\nname = \"c\"\nkind = \"linear\"\nout_feature = 3\n"),
+    );
     assert!(err.contains("out_feature"), "{err}");
     let err = model_error(
         "neuron",
@@ -141,7 +217,11 @@ fn bad_model_keys_and_references() {
 /// does not share code with the reader.
 fn npy_f32(shape: &[usize], data: &[f32]) -> Vec<u8> {
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-    let shape_txt = if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
+    let shape_txt = if dims.len() == 1 {
+        format!("({},)", dims[0])
+    } else {
+        format!("({})", dims.join(", "))
+    };
     let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape_txt}, }}");
     while (10 + header.len() + 1) % 64 != 0 {
         header.push(' ');
@@ -168,9 +248,20 @@ fn weight_model(dir: &Path, weights: &str) -> std::path::PathBuf {
 fn weights_load_and_nan_is_rejected() {
     let d = tempdir("weights-ok");
     std::fs::create_dir_all(d.join("w")).unwrap();
-    std::fs::write(d.join("w/fc.weight.npy"), npy_f32(&[2, 64], &vec![0.5; 128])).unwrap();
+    std::fs::write(
+        d.join("w/fc.weight.npy"),
+        npy_f32(&[2, 64], &vec![0.5; 128]),
+    )
+    .unwrap();
     let m = weight_model(&d, "w");
-    let r = neurochip(&["map", "--chip", "speck2f", "--model", m.to_str().unwrap(), "--json"]);
+    let r = neurochip(&[
+        "map",
+        "--chip",
+        "speck2f",
+        "--model",
+        m.to_str().unwrap(),
+        "--json",
+    ]);
     assert_eq!(r.code, 0, "{}", r.stderr);
 
     let d = tempdir("weights-nan");
@@ -181,11 +272,19 @@ fn weights_load_and_nan_is_rejected() {
     let m = weight_model(&d, "w");
     let r = neurochip(&["map", "--chip", "speck2f", "--model", m.to_str().unwrap()]);
     assert_eq!(r.code, 2);
-    assert!(r.stderr.contains("fc.weight") && r.stderr.contains("77"), "{}", r.stderr);
+    assert!(
+        r.stderr.contains("fc.weight") && r.stderr.contains("77"),
+        "{}",
+        r.stderr
+    );
 
     let d = tempdir("weights-shape");
     std::fs::create_dir_all(d.join("w")).unwrap();
-    std::fs::write(d.join("w/fc.weight.npy"), npy_f32(&[3, 64], &vec![0.5; 192])).unwrap();
+    std::fs::write(
+        d.join("w/fc.weight.npy"),
+        npy_f32(&[3, 64], &vec![0.5; 192]),
+    )
+    .unwrap();
     let m = weight_model(&d, "w");
     let r = neurochip(&["map", "--chip", "speck2f", "--model", m.to_str().unwrap()]);
     assert_eq!(r.code, 2);

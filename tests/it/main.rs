@@ -3,4 +3,4 @@
 mod bad_input;
 mod common;
 mod map_golden;
-
+mod map_props;

@@ -7,12 +7,18 @@ fn map_json(chip: &str, model: &str, extra: &[&str]) -> (i32, Value) {
     let mut args = vec!["map", "--chip", chip, "--model", model, "--json"];
     args.extend_from_slice(extra);
     let r = neurochip(&args);
-    let v: Value = serde_json::from_str(&r.stdout).unwrap_or_else(|e| panic!("bad JSON ({e}): {}\n{}", r.stdout, r.stderr));
+    let v: Value = serde_json::from_str(&r.stdout)
+        .unwrap_or_else(|e| panic!("bad JSON ({e}): {}\n{}", r.stdout, r.stderr));
     (r.code, v)
 }
 
 fn col(v: &Value, key: &str) -> Vec<Value> {
-    v["layers"].as_array().unwrap().iter().map(|l| l[key].clone()).collect()
+    v["layers"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|l| l[key].clone())
+        .collect()
 }
 
 #[test]
@@ -23,14 +29,31 @@ fn dynapcnn_ball_on_speck2f_matches_sinabs() {
     assert_eq!(v["chip"], "speck2f");
     assert_eq!(v["model"], "ball-dynapcnn");
     let cores: Vec<Value> = col(&v, "cores");
-    assert_eq!(cores, vec![serde_json::json!([0]), serde_json::json!([1]), serde_json::json!([2]), serde_json::json!([3])]);
-    let k: Vec<u64> = col(&v, "kernel_memory").iter().map(|x| x.as_u64().unwrap()).collect();
-    let n: Vec<u64> = col(&v, "neuron_memory").iter().map(|x| x.as_u64().unwrap()).collect();
+    assert_eq!(
+        cores,
+        vec![
+            serde_json::json!([0]),
+            serde_json::json!([1]),
+            serde_json::json!([2]),
+            serde_json::json!([3])
+        ]
+    );
+    let k: Vec<u64> = col(&v, "kernel_memory")
+        .iter()
+        .map(|x| x.as_u64().unwrap())
+        .collect();
+    let n: Vec<u64> = col(&v, "neuron_memory")
+        .iter()
+        .map(|x| x.as_u64().unwrap())
+        .collect();
     assert_eq!(k, vec![128, 256, 16384, 8192]);
     assert_eq!(n, vec![4096, 1024, 64, 128]);
     assert_eq!(v["resources"]["cores"], 4);
     assert!(v["violations"].as_array().unwrap().is_empty());
-    assert_eq!(v["layers"][0]["members"], serde_json::json!(["conv1", "pool1"]));
+    assert_eq!(
+        v["layers"][0]["members"],
+        serde_json::json!(["conv1", "pool1"])
+    );
 }
 
 #[test]
@@ -53,17 +76,27 @@ fn loihi_width_variant_is_rejected_on_speck2f_for_kernel_memory() {
 
 #[test]
 fn akida_ball_modes() {
-    let (code, v) = map_json("akd1000", "models/ball-akida.toml", &["--akida-mode", "minimal"]);
+    let (code, v) = map_json(
+        "akd1000",
+        "models/ball-akida.toml",
+        &["--akida-mode", "minimal"],
+    );
     assert_eq!(code, 0, "{v}");
     assert_eq!(v["resources"]["nps"], 3);
     assert_eq!(v["resources"]["sequences"], 1);
-    assert_eq!(v["resources"]["nps_by_type"], serde_json::json!({"cnp1": 1, "fnp3": 2}));
+    assert_eq!(
+        v["resources"]["nps_by_type"],
+        serde_json::json!({"cnp1": 1, "fnp3": 2})
+    );
     let (code, v) = map_json("akd1000", "models/ball-akida.toml", &[]);
     assert_eq!(code, 0);
     assert_eq!(v["mode"], "all-nps");
     assert_eq!(v["resources"]["nps"], 6);
     assert_eq!(v["resources"]["sequences"], 1);
-    assert_eq!(v["resources"]["nps_by_type"], serde_json::json!({"cnp1": 4, "fnp3": 2}));
+    assert_eq!(
+        v["resources"]["nps_by_type"],
+        serde_json::json!({"cnp1": 4, "fnp3": 2})
+    );
     assert_eq!(v["layers"][0]["np_types"], serde_json::json!(["hrc"]));
     assert_eq!(v["layers"][0]["cores"], serde_json::json!([]));
 }
@@ -74,8 +107,14 @@ fn loihi2_ball_maps_with_cores_and_synapse_memory() {
     assert_eq!(code, 0, "{v}");
     let cores = v["resources"]["cores"].as_u64().unwrap();
     assert!(cores >= 4 && cores <= 128, "{cores}");
-    let total: u64 = col(&v, "synapse_memory_words").iter().map(|x| x.as_u64().unwrap()).sum();
-    assert_eq!(v["resources"]["synapse_memory_words"].as_u64().unwrap(), total);
+    let total: u64 = col(&v, "synapse_memory_words")
+        .iter()
+        .map(|x| x.as_u64().unwrap())
+        .sum();
+    assert_eq!(
+        v["resources"]["synapse_memory_words"].as_u64().unwrap(),
+        total
+    );
     // fc1 (12544 inputs x 64 outputs, 8-bit dense) is the memory-bound layer: every input
     // axon costs ceil((s * 8 + 10) / 64) words for s neurons per core.
     let fc1 = &v["layers"][2];
@@ -83,7 +122,10 @@ fn loihi2_ball_maps_with_cores_and_synapse_memory() {
     let s = fc1["neurons_per_core"].as_u64().unwrap();
     let per_core = 12544 * (s * 8 + 10).div_ceil(64);
     assert!(per_core <= 24576);
-    assert!(12544 * ((s + 1) * 8 + 10).div_ceil(64) > 24576, "the split is the largest that fits");
+    assert!(
+        12544 * ((s + 1) * 8 + 10).div_ceil(64) > 24576,
+        "the split is the largest that fits"
+    );
     assert!(!v["resources"]["hops"].as_array().unwrap().is_empty());
 }
 
@@ -91,7 +133,11 @@ fn loihi2_ball_maps_with_cores_and_synapse_memory() {
 fn default_job_maps_all_three_ball_models() {
     let r = neurochip(&["map"]);
     assert_eq!(r.code, 0, "{}{}", r.stdout, r.stderr);
-    for m in ["ball-dynapcnn on speck2f: maps", "ball-akida on akd1000 (mode all-nps): maps", "ball-loihi2 on loihi2: maps"] {
+    for m in [
+        "ball-dynapcnn on speck2f: maps",
+        "ball-akida on akd1000 (mode all-nps): maps",
+        "ball-loihi2 on loihi2: maps",
+    ] {
         assert!(r.stdout.contains(m), "{m} missing in\n{}", r.stdout);
     }
 }
@@ -101,8 +147,16 @@ fn chips_lists_every_shipped_chip() {
     let r = neurochip(&["chips", "--json"]);
     assert_eq!(r.code, 0, "{}", r.stderr);
     let v: Value = serde_json::from_str(&r.stdout).unwrap();
-    let names: Vec<&str> = v.as_array().unwrap().iter().map(|c| c["name"].as_str().unwrap()).collect();
-    assert_eq!(names, vec!["akd1000", "akd1500", "dynapcnn", "loihi", "loihi2", "speck2f"]);
+    let names: Vec<&str> = v
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        names,
+        vec!["akd1000", "akd1500", "dynapcnn", "loihi", "loihi2", "speck2f"]
+    );
     let r = neurochip(&["chips"]);
     assert_eq!(r.code, 0);
     assert!(r.stdout.contains("speck2f"));
