@@ -412,7 +412,7 @@ pub fn infer_shape(op: &Op, input: Shape) -> Result<Shape, String> {
                     }
                 }
             }
-            if input.c % c.groups != 0 || c.out_channels % c.groups != 0 {
+            if !input.c.is_multiple_of(c.groups) || !c.out_channels.is_multiple_of(c.groups) {
                 return Err(format!(
                     "groups = {} must divide the input channels ({}) and the output channels ({})",
                     c.groups, input.c, c.out_channels

@@ -106,7 +106,7 @@ fn loihi2_ball_maps_with_cores_and_synapse_memory() {
     let (code, v) = map_json("loihi2", "models/ball-loihi2.toml", &[]);
     assert_eq!(code, 0, "{v}");
     let cores = v["resources"]["cores"].as_u64().unwrap();
-    assert!(cores >= 4 && cores <= 128, "{cores}");
+    assert!((4..=128).contains(&cores), "{cores}");
     let total: u64 = col(&v, "synapse_memory_words")
         .iter()
         .map(|x| x.as_u64().unwrap())
