@@ -11,14 +11,29 @@
 //! This module knows nothing of chips.
 
 use std::fmt;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
 pub mod native;
+pub mod nir;
 pub mod weights;
 
 pub use native::load_toml;
+pub use nir::load_nir;
+
+/// Loads a model file, choosing the reader by extension: `.nir` (any case) is NIR
+/// ([`load_nir`]), anything else the native TOML format ([`load_toml`]).
+pub fn load(path: &Path) -> Result<Network, ModelError> {
+    let is_nir = path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("nir"));
+    if is_nir {
+        load_nir(path)
+    } else {
+        load_toml(path)
+    }
+}
 
 /// A tensor shape in PyTorch order (channels, height, width). Flat vectors are `(n, 1, 1)`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
@@ -406,7 +421,7 @@ pub fn infer_shape(op: &Op, input: Shape) -> Result<Shape, String> {
                     }
                 }
             }
-            if input.c % c.groups != 0 || c.out_channels % c.groups != 0 {
+            if !input.c.is_multiple_of(c.groups) || !c.out_channels.is_multiple_of(c.groups) {
                 return Err(format!(
                     "groups = {} must divide the input channels ({}) and the output channels ({})",
                     c.groups, input.c, c.out_channels

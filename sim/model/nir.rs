@@ -1,0 +1,1542 @@
+//! NIR import: reads a graph written by the `nir` Python package (`nir.write`, NIR 1.0)
+//! into a checked [`Network`].
+//!
+//! # The file
+//!
+//! A NIR file is HDF5. The root holds a `version` string (a dataset, or an attribute in
+//! some writers) and a group `node` of type `NIRGraph` with
+//!
+//! * `node/nodes/<name>/`: one group per node, with a `type` string and one dataset per
+//!   parameter (numbers, or a string for `padding = "same"`); an optional `metadata`
+//!   subgroup is ignored;
+//! * `node/edges`: an `(n, 2)` array of `(source, destination)` node names (also read:
+//!   an `edges` group with `src` and `dst` string arrays).
+//!
+//! It is read with the pure-Rust `hdf5-pure` crate (gzip-compressed and contiguous
+//! datasets alike).
+//!
+//! # Nodes
+//!
+//! | NIR node | becomes |
+//! |---|---|
+//! | `Input` (`shape`) | the network input: `[n]` is `(n, 1, 1)`, `[c, h, w]` is itself (leading 1s of a longer shape are dropped) |
+//! | `Output` (`shape`) | nothing; its shape is checked against what feeds it |
+//! | `Conv2d` (`weight [out, in/groups, kh, kw]`, `bias`, `stride`, `padding` (numbers, `"same"` or `"valid"`), `dilation`, `groups`, `input_shape`) | [`Op::Conv2d`]; an all-zero bias means no bias |
+//! | `Linear` (`weight [out, in]`) | [`Op::Linear`] without bias |
+//! | `Affine` (`weight`, `bias`) | [`Op::Linear`]; an all-zero bias means no bias |
+//! | `SumPool2d` / `AvgPool2d` (`kernel_size`, `stride`, `padding`) | [`Op::Pool`] |
+//! | `Flatten` (`start_dim`, `end_dim`, `input_type`) | [`Op::Flatten`] (always to a flat vector, see below) |
+//! | `Scale` (`scale`) | [`Op::Scale`] |
+//! | `IF`, `LIF`, `CubaLIF` | the [`Neuron`] of the layer before, see below |
+//!
+//! Every other type (`Delay`, `Threshold`, `I`, `LI`, `CubaLI`, `Conv1d`, nested
+//! `NIRGraph`, ...) is an error naming the node.
+//!
+//! # Order and branches
+//!
+//! Layers are listed in topological order of the edges. Ties are broken by the order in
+//! which a breadth-first walk from the `Input` (following edges in file order) first
+//! reaches a node, then by name, so the result does not depend on HDF5's name-ordered
+//! listing of the nodes. A node with several inputs sums them; a node may feed several.
+//! Edges naming a missing node, cycles (recurrent graphs), nodes not reachable from the
+//! input and a node summing the network input with another branch are errors.
+//!
+//! # Neurons
+//!
+//! A neuron node is folded into the layer before it (conv, linear, affine or pool) when
+//! that layer feeds only the neuron and has no neuron yet; the layer keeps its own name.
+//! Otherwise it becomes a layer of its own: an identity [`Op::Scale`] (one factor of 1)
+//! carrying the neuron, named after the neuron node. Neuron parameters must be the same
+//! for every neuron of a node (neurochip has one neuron model per layer), their arrays
+//! must hold one value or one per neuron, and `v_reset` must be 0.
+//!
+//! * `IF` becomes [`Neuron::If`] with `threshold = v_threshold / r` (in units of the
+//!   layer's weighted input, since `dv/dt = r I`), [`Reset::Subtract`], no lower bound,
+//!   single spikes. NIR's IF formally resets to `v_reset`; sinabs, the main source of IF
+//!   nodes for DynapCNN / Speck, writes its subtract-reset IAF as an IF with
+//!   `v_reset = 0`, so neurochip reads it as reset by subtraction.
+//! * `LIF` and `CubaLIF` become Loihi fixed-point [`Neuron::Lif`], see [`lava_lif`].
+//!
+//! # Shapes
+//!
+//! Shapes are inferred with [`infer_shapes`] (PyTorch rules, non-square kernels
+//! included), then checked against NIR's own entries where the file has them: a
+//! `Conv2d`'s `input_shape` and in-channels, `Linear` / `Affine` in-features, a
+//! `Flatten`'s `input_type`, the size of neuron and `Scale` parameter arrays, and each
+//! `Output`'s `shape`. NIR 1.0.8 computes a `Conv2d`'s output type with the kernel height
+//! on both axes; neurochip does not use it.
+//!
+//! `Flatten` always flattens everything: the layer graph knows only `(c, h, w)` maps and
+//! flat vectors, and a partial flatten followed by a `Linear` would not match the
+//! weight's in-features anyway.
+//!
+//! # Errors
+//!
+//! Every problem is a [`ModelError::Nir`] naming the file and, where there is one, the
+//! node. Truncated or corrupt files give an error, never a panic: array sizes are
+//! bounded before reading, and the reader runs under `catch_unwind` as a last resort.
+
+use std::collections::{BTreeMap, BinaryHeap, VecDeque};
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::path::Path;
+
+use hdf5_pure::{DType, Dataset, Group, VlenStringReadOptions};
+
+use super::{
+    infer_shapes, weights::weight_shape, Conv2d, Layer, Linear, ModelError, Network, Neuron, Op,
+    Padding, Pool, PoolKind, Reset, Shape, Tensor, MAX_DIM,
+};
+
+/// Float weight that one Loihi weight-mantissa step stands for, inverted: a float weight
+/// `w` is the mantissa `round(w * 256)`. This is the fixed-point convention of NIR's
+/// reference Lava importer (`paper/nir_to_lava.py`: weights `w * 256`, threshold
+/// `int(v_thr * 131071) >> 9`, i.e. `v_thr * 256`). The `vth` and `bias_mant` that
+/// [`lava_lif`] derives assume that the chip quantises the layer's weights with this scale.
+pub const LAVA_WEIGHT_SCALE: f64 = 256.0;
+
+/// Largest array (elements) read from a file; larger claims are corrupt headers.
+const MAX_ELEMENTS: u64 = 1 << 26;
+
+/// Largest number of nodes or edges accepted.
+const MAX_NODES: usize = 1 << 16;
+
+/// Major NIR versions this importer reads.
+const MAX_MAJOR_VERSION: u64 = 1;
+
+fn nerr(file: &Path, reason: impl Into<String>) -> ModelError {
+    ModelError::Nir {
+        file: file.to_path_buf(),
+        reason: reason.into(),
+    }
+}
+
+/// Loads a NIR file (HDF5, as written by `nir.write`) into a checked network: layers in
+/// topological order, shapes inferred and checked, weights attached from the file.
+///
+/// Every failure, a truncated or corrupt file included, is a [`ModelError::Nir`] that
+/// names the file (and the node, where one is at fault).
+pub fn load_nir(path: &Path) -> Result<Network, ModelError> {
+    let bytes = std::fs::read(path).map_err(|e| nerr(path, format!("cannot read file: {e}")))?;
+    match catch_unwind(AssertUnwindSafe(|| import(path, bytes))) {
+        Ok(result) => result,
+        Err(_) => Err(nerr(
+            path,
+            "the HDF5 reader failed on malformed data (is the file truncated or corrupt?)",
+        )),
+    }
+}
+
+/// One dataset's contents.
+#[derive(Debug, Clone, PartialEq)]
+enum Data {
+    Num(Vec<f64>),
+    Str(Vec<String>),
+}
+
+/// A dataset: shape and values.
+#[derive(Debug, Clone, PartialEq)]
+struct Value {
+    shape: Vec<usize>,
+    data: Data,
+}
+
+/// A node as stored: its name, type and parameter datasets.
+#[derive(Debug, Clone)]
+struct RawNode {
+    name: String,
+    kind: String,
+    fields: BTreeMap<String, Value>,
+}
+
+fn h5(e: hdf5_pure::Error) -> String {
+    let text = e.to_string();
+    if text.contains("EOF") {
+        format!("{text} (the file looks truncated)")
+    } else {
+        text
+    }
+}
+
+/// Reads one dataset, refusing absurd sizes before allocating.
+fn read_value(ds: &Dataset) -> Result<Value, String> {
+    let shape = ds.shape().map_err(h5)?;
+    let mut n: u64 = 1;
+    for &d in &shape {
+        n = n.saturating_mul(d);
+    }
+    if n > MAX_ELEMENTS {
+        return Err(format!(
+            "dataset claims shape {shape:?} ({n} elements, more than {MAX_ELEMENTS})"
+        ));
+    }
+    let shape: Vec<usize> = shape.iter().map(|&d| d as usize).collect();
+    let data = match ds.dtype().map_err(h5)? {
+        DType::VariableLengthString => Data::Str(
+            ds.read_vlen_strings(
+                VlenStringReadOptions::new()
+                    .with_max_elements(MAX_NODES * 4)
+                    .with_max_payload_bytes(1 << 24),
+            )
+            .map_err(h5)?,
+        ),
+        DType::String => Data::Str(ds.read_string().map_err(h5)?),
+        DType::F32
+        | DType::F64
+        | DType::I8
+        | DType::I16
+        | DType::I32
+        | DType::I64
+        | DType::U8
+        | DType::U16
+        | DType::U32
+        | DType::U64 => Data::Num(ds.read_f64().map_err(h5)?),
+        other => return Err(format!("unsupported datatype {other}")),
+    };
+    let len = match &data {
+        Data::Num(v) => v.len(),
+        Data::Str(v) => v.len(),
+    };
+    if len as u64 != n {
+        return Err(format!(
+            "dataset of shape {shape:?} holds {len} values instead of {n}"
+        ));
+    }
+    Ok(Value { shape, data })
+}
+
+fn one_string(v: &Value) -> Option<&str> {
+    match &v.data {
+        Data::Str(s) if s.len() == 1 => Some(s[0].as_str()),
+        _ => None,
+    }
+}
+
+/// Reads one node group.
+fn read_node(group: &Group, name: &str) -> Result<RawNode, String> {
+    let subgroups = group.groups().map_err(h5)?;
+    let mut fields = BTreeMap::new();
+    for d in group.datasets().map_err(h5)? {
+        let ds = group.dataset(&d).map_err(h5)?;
+        let v = read_value(&ds).map_err(|r| format!("field `{d}`: {r}"))?;
+        if let Data::Num(x) = &v.data {
+            if let Some(i) = x.iter().position(|v| !v.is_finite()) {
+                return Err(format!(
+                    "field `{d}` holds a non-finite value ({}) at flat index {i}",
+                    x[i]
+                ));
+            }
+        }
+        fields.insert(d, v);
+    }
+    let kind = match fields.remove("type") {
+        Some(v) => one_string(&v)
+            .ok_or("field `type` is not a single string")?
+            .to_string(),
+        None if subgroups.iter().any(|g| g == "nodes") => "NIRGraph".to_string(),
+        None => return Err("has no `type`".to_string()),
+    };
+    Ok(RawNode {
+        name: name.to_string(),
+        kind,
+        fields,
+    })
+}
+
+/// Reads the `(source, destination)` pairs of a graph group.
+fn read_edges(graph: &Group) -> Result<Vec<(String, String)>, String> {
+    let datasets = graph.datasets().map_err(h5)?;
+    if datasets.iter().any(|d| d == "edges") {
+        let v = read_value(&graph.dataset("edges").map_err(h5)?)
+            .map_err(|r| format!("`edges`: {r}"))?;
+        let Data::Str(names) = v.data else {
+            return Err("`edges` is not an array of node names".into());
+        };
+        let ok = match v.shape.as_slice() {
+            [_, 2] => true,
+            [n] => *n == 0,
+            _ => false,
+        };
+        if !ok {
+            return Err(format!(
+                "`edges` has shape {:?}, expected (n, 2) source / destination names",
+                v.shape
+            ));
+        }
+        return Ok(names
+            .chunks_exact(2)
+            .map(|p| (p[0].clone(), p[1].clone()))
+            .collect());
+    }
+    if graph.groups().map_err(h5)?.iter().any(|g| g == "edges") {
+        let g = graph.group("edges").map_err(h5)?;
+        let read = |k: &str| -> Result<Vec<String>, String> {
+            let v = read_value(
+                &g.dataset(k)
+                    .map_err(|e| format!("`edges/{k}`: {}", h5(e)))?,
+            )
+            .map_err(|r| format!("`edges/{k}`: {r}"))?;
+            match v.data {
+                Data::Str(s) => Ok(s),
+                Data::Num(_) => Err(format!("`edges/{k}` is not an array of node names")),
+            }
+        };
+        let (src, dst) = (read("src")?, read("dst")?);
+        if src.len() != dst.len() {
+            return Err(format!(
+                "`edges/src` has {} names but `edges/dst` has {}",
+                src.len(),
+                dst.len()
+            ));
+        }
+        return Ok(src.into_iter().zip(dst).collect());
+    }
+    Err("the graph has no `edges`".into())
+}
+
+/// What a node becomes.
+#[derive(Debug, Clone)]
+enum Kind {
+    Input(Shape),
+    Output(Vec<usize>),
+    Op {
+        op: Op,
+        weight: Option<Tensor>,
+        bias: Option<Vec<f32>>,
+        /// NIR's own input shape: `[h, w]` for a conv, full dims for a flatten.
+        declared_in: Option<Vec<usize>>,
+        /// Size of a `Scale` parameter array (`Some` for scales only).
+        param_shape: Option<Vec<usize>>,
+    },
+    Neuron {
+        neuron: Neuron,
+        /// Shape of the parameter arrays.
+        param_shape: Vec<usize>,
+    },
+}
+
+impl RawNode {
+    fn field(&self, f: &str) -> Result<&Value, String> {
+        self.fields
+            .get(f)
+            .ok_or_else(|| format!("missing field `{f}`"))
+    }
+
+    fn num(&self, f: &str) -> Result<(&[usize], &[f64]), String> {
+        let v = self.field(f)?;
+        match &v.data {
+            Data::Num(x) => Ok((&v.shape, x)),
+            Data::Str(_) => Err(format!("field `{f}` is a string, expected numbers")),
+        }
+    }
+
+    fn ints(&self, f: &str, lo: usize) -> Result<Vec<usize>, String> {
+        let (_, x) = self.num(f)?;
+        x.iter()
+            .map(|&v| {
+                if v.fract() != 0.0 || v < lo as f64 || v > MAX_DIM as f64 {
+                    Err(format!(
+                        "field `{f}` holds {v}, expected whole numbers in {lo}..={MAX_DIM}"
+                    ))
+                } else {
+                    Ok(v as usize)
+                }
+            })
+            .collect()
+    }
+
+    fn signed(&self, f: &str) -> Result<i64, String> {
+        let (_, x) = self.num(f)?;
+        match x {
+            [v] if v.fract() == 0.0 && v.abs() <= 64.0 => Ok(*v as i64),
+            _ => Err(format!("field `{f}` must be one small whole number")),
+        }
+    }
+
+    /// One or two whole numbers, as `[rows, cols]`.
+    fn pair(&self, f: &str, lo: usize) -> Result<[usize; 2], String> {
+        match self.ints(f, lo)?.as_slice() {
+            [a] => Ok([*a, *a]),
+            [a, b] => Ok([*a, *b]),
+            v => Err(format!(
+                "field `{f}` has {} values, expected 1 or 2",
+                v.len()
+            )),
+        }
+    }
+
+    fn tensor(&self, f: &str) -> Result<Tensor, String> {
+        let (shape, x) = self.num(f)?;
+        Ok(Tensor {
+            shape: shape.to_vec(),
+            data: x.iter().map(|&v| v as f32).collect(),
+        })
+    }
+
+    /// A parameter that must be the same for every neuron; returns it and the array shape.
+    fn uniform(&self, f: &str) -> Result<(f64, Vec<usize>), String> {
+        let (shape, x) = self.num(f)?;
+        uniform(f, x).map(|v| (v, shape.to_vec()))
+    }
+
+    fn opt_uniform(&self, f: &str, default: f64) -> Result<f64, String> {
+        if self.fields.contains_key(f) {
+            Ok(self.uniform(f)?.0)
+        } else {
+            Ok(default)
+        }
+    }
+
+    /// Bias of length `n`, `None` when absent or all zero.
+    fn bias(&self, n: usize) -> Result<Option<Vec<f32>>, String> {
+        if !self.fields.contains_key("bias") {
+            return Ok(None);
+        }
+        let (_, x) = self.num("bias")?;
+        if x.iter().all(|&v| v == 0.0) {
+            return Ok(None);
+        }
+        if x.len() != n {
+            return Err(format!(
+                "`bias` has {} values but the weight has {n} outputs",
+                x.len()
+            ));
+        }
+        Ok(Some(x.iter().map(|&v| v as f32).collect()))
+    }
+}
+
+fn uniform(f: &str, x: &[f64]) -> Result<f64, String> {
+    let Some(&first) = x.first() else {
+        return Err(format!("field `{f}` is empty"));
+    };
+    let (lo, hi) = x
+        .iter()
+        .fold((first, first), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+    if hi - lo > 1e-6 * hi.abs().max(lo.abs()).max(1e-30) {
+        return Err(format!(
+            "field `{f}` differs between neurons ({lo} to {hi}); neurochip needs one value per layer"
+        ));
+    }
+    Ok(first)
+}
+
+fn shape_from_dims(dims: &[usize]) -> Result<Shape, String> {
+    let mut d = dims;
+    while d.len() > 3 && d[0] == 1 {
+        d = &d[1..];
+    }
+    match *d {
+        [n] => Ok(Shape::new(n, 1, 1)),
+        [c, h, w] => Ok(Shape::new(c, h, w)),
+        _ => Err(format!("shape {dims:?} is neither [n] nor [c, h, w]")),
+    }
+}
+
+/// Converts a parsed node into what it becomes.
+fn parse_node(n: &RawNode) -> Result<Kind, String> {
+    Ok(match n.kind.as_str() {
+        "Input" => {
+            let dims = n.ints("shape", 1)?;
+            Kind::Input(shape_from_dims(&dims).map_err(|r| format!("`shape`: {r}"))?)
+        }
+        "Output" => Kind::Output(if n.fields.contains_key("shape") {
+            n.ints("shape", 1)?
+        } else {
+            vec![]
+        }),
+        "Conv2d" => {
+            let weight = n.tensor("weight")?;
+            let &[out, _, kh, kw] = weight.shape.as_slice() else {
+                return Err(format!(
+                    "`weight` has shape {:?}, expected [out, in/groups, kh, kw]",
+                    weight.shape
+                ));
+            };
+            let padding = match n.field("padding")? {
+                Value {
+                    data: Data::Str(_), ..
+                } => match one_string(n.field("padding")?) {
+                    Some("same") => Padding::Same,
+                    Some("valid") => Padding::Explicit([0, 0]),
+                    other => {
+                        return Err(format!(
+                            "`padding` {other:?} is not a number, `same` or `valid`"
+                        ))
+                    }
+                },
+                _ => Padding::Explicit(n.pair("padding", 0)?),
+            };
+            let bias = n.bias(out)?;
+            let declared_in = if n.fields.contains_key("input_shape") {
+                Some(n.ints("input_shape", 1)?)
+            } else {
+                None
+            };
+            Kind::Op {
+                op: Op::Conv2d(Conv2d {
+                    out_channels: out,
+                    kernel: [kh, kw],
+                    stride: n.pair("stride", 1)?,
+                    padding,
+                    dilation: n.pair("dilation", 1)?,
+                    groups: match n.ints("groups", 1)?.as_slice() {
+                        [g] => *g,
+                        _ => return Err("`groups` must be one number".into()),
+                    },
+                    bias: bias.is_some(),
+                }),
+                weight: Some(weight),
+                bias,
+                declared_in,
+                param_shape: None,
+            }
+        }
+        "Linear" | "Affine" => {
+            let weight = n.tensor("weight")?;
+            let &[out, _] = weight.shape.as_slice() else {
+                return Err(format!(
+                    "`weight` has shape {:?}, expected [out, in]",
+                    weight.shape
+                ));
+            };
+            let bias = if n.kind == "Affine" {
+                n.field("bias")?;
+                n.bias(out)?
+            } else {
+                None
+            };
+            Kind::Op {
+                op: Op::Linear(Linear {
+                    out_features: out,
+                    bias: bias.is_some(),
+                }),
+                weight: Some(weight),
+                bias,
+                declared_in: None,
+                param_shape: None,
+            }
+        }
+        "SumPool2d" | "AvgPool2d" => {
+            let kernel = n.pair("kernel_size", 1)?;
+            let stride = if n.fields.contains_key("stride") {
+                n.pair("stride", 1)?
+            } else {
+                kernel
+            };
+            let padding = if n.fields.contains_key("padding") {
+                n.pair("padding", 0)?
+            } else {
+                [0, 0]
+            };
+            Kind::Op {
+                op: Op::Pool(Pool {
+                    kind: if n.kind == "SumPool2d" {
+                        PoolKind::Sum
+                    } else {
+                        PoolKind::Avg
+                    },
+                    kernel,
+                    stride,
+                    padding: Padding::Explicit(padding),
+                }),
+                weight: None,
+                bias: None,
+                declared_in: None,
+                param_shape: None,
+            }
+        }
+        "Flatten" => {
+            let declared_in = if n.fields.contains_key("input_type") {
+                Some(n.ints("input_type", 1)?)
+            } else {
+                None
+            };
+            let start = if n.fields.contains_key("start_dim") {
+                n.signed("start_dim")?
+            } else {
+                1
+            };
+            let end = if n.fields.contains_key("end_dim") {
+                n.signed("end_dim")?
+            } else {
+                -1
+            };
+            if let Some(d) = &declared_in {
+                let rank = d.len() as i64;
+                let norm = |x: i64| if x < 0 { x + rank } else { x };
+                let (s, e) = (norm(start), norm(end));
+                if s < 0 || e >= rank || s > e {
+                    return Err(format!(
+                        "`start_dim` {start} / `end_dim` {end} do not fit the input {d:?}"
+                    ));
+                }
+            }
+            Kind::Op {
+                op: Op::Flatten,
+                weight: None,
+                bias: None,
+                declared_in,
+                param_shape: None,
+            }
+        }
+        "Scale" => {
+            let (shape, x) = n.num("scale")?;
+            Kind::Op {
+                op: Op::Scale {
+                    factors: x.iter().map(|&v| v as f32).collect(),
+                },
+                weight: None,
+                bias: None,
+                declared_in: None,
+                param_shape: Some(shape.to_vec()),
+            }
+        }
+        "IF" => {
+            let (v_threshold, param_shape) = n.uniform("v_threshold")?;
+            let (r, _) = n.uniform("r")?;
+            check_reset(n)?;
+            if r <= 0.0 {
+                return Err(format!("`r` = {r} must be positive"));
+            }
+            let threshold = v_threshold / r;
+            if !(threshold > 0.0 && threshold < 1e12) {
+                return Err(format!(
+                    "threshold v_threshold / r = {threshold} must be positive"
+                ));
+            }
+            Kind::Neuron {
+                neuron: Neuron::If {
+                    threshold,
+                    reset: Reset::Subtract,
+                    min_v: None,
+                    multi_spike: false,
+                },
+                param_shape,
+            }
+        }
+        "LIF" | "CubaLIF" => {
+            let cuba = n.kind == "CubaLIF";
+            let (v_threshold, param_shape) = n.uniform("v_threshold")?;
+            check_reset(n)?;
+            let p = LifParams {
+                tau_mem: n.uniform(if cuba { "tau_mem" } else { "tau" })?.0,
+                tau_syn: if cuba {
+                    Some(n.uniform("tau_syn")?.0)
+                } else {
+                    None
+                },
+                r: n.uniform("r")?.0,
+                v_leak: n.opt_uniform("v_leak", 0.0)?,
+                v_threshold,
+                w_in: if cuba {
+                    n.opt_uniform("w_in", 1.0)?
+                } else {
+                    1.0
+                },
+            };
+            Kind::Neuron {
+                neuron: lava_lif(&p)?,
+                param_shape,
+            }
+        }
+        other => {
+            return Err(format!(
+                "type `{other}` is not supported (neurochip imports Input, Output, Conv2d, \
+                 Linear, Affine, SumPool2d, AvgPool2d, Flatten, Scale, IF, LIF, CubaLIF)"
+            ))
+        }
+    })
+}
+
+fn check_reset(n: &RawNode) -> Result<(), String> {
+    let v_reset = n.opt_uniform("v_reset", 0.0)?;
+    if v_reset != 0.0 {
+        return Err(format!(
+            "`v_reset` = {v_reset} is not supported (neurochip neurons reset by subtraction \
+             (IF) or to 0 (Loihi LIF))"
+        ));
+    }
+    Ok(())
+}
+
+/// Continuous-time parameters of a NIR `LIF` (`tau_syn = None`) or `CubaLIF` node, one
+/// value per node.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LifParams {
+    /// Membrane time constant (`tau` of a LIF, `tau_mem` of a CubaLIF), in time steps.
+    pub tau_mem: f64,
+    /// Synaptic time constant in time steps; `None` for a LIF (no synaptic current state).
+    pub tau_syn: Option<f64>,
+    /// Resistance `r`.
+    pub r: f64,
+    /// Leak (resting) potential.
+    pub v_leak: f64,
+    /// Firing threshold.
+    pub v_threshold: f64,
+    /// Input current weight `w_in` (CubaLIF; 1 for a LIF).
+    pub w_in: f64,
+}
+
+/// Converts NIR LIF / CubaLIF parameters into Loihi fixed-point [`Neuron::Lif`] ones, as
+/// Lava does.
+///
+/// Assumptions: one time step is the NIR time unit (`dt = 1`), NIR's equations are
+/// integrated by forward Euler, and weights are quantised with [`LAVA_WEIGHT_SCALE`].
+///
+/// * NIR, discretised: `I' = (1 - 1/tau_syn) I + (w_in / tau_syn) x` and
+///   `v' = (1 - 1/tau_mem) v + (r / tau_mem) I + v_leak / tau_mem`; a LIF has no `I`
+///   state (`I = x`).
+/// * Lava bit-accurate LIF: `u' = u (4096 - (du + 1)) / 4096 + (x << 6)` and
+///   `v' = v (4096 - dv) / 4096 + u' + (bias_mant << bias_exp)`, spike when
+///   `v > vth << 6`.
+/// * Hence `dv = round(4096 / tau_mem)` (`0..=4096`), and `du = round(4096 / tau_syn) - 1`
+///   (Loihi adds 1 to `du`; `0..=4095`), or `du = 4095` for a LIF (the current is
+///   cleared every step).
+/// * Matching `I = (w_in / tau_syn) u` and `v_nir = g v_lava` with input gain
+///   `g = (r / tau_mem) (w_in / tau_syn)` (LIF: `g = r / tau`) gives the threshold
+///   `vth = round(256 v_threshold / g)` (`0..2^17`) and the bias
+///   `bias_mant << bias_exp = round(64 * 256 * v_leak / (tau_mem g))` (the bias is
+///   added below Loihi's 6-bit activation shift), with the smallest `bias_exp` (`0..=7`)
+///   that fits `bias_mant` in 13 signed bits. The input gain is folded into `vth` and the
+///   bias; weights stay as in the file (NIR's reference importer scales them instead).
+/// * Lava updates `v` from the new `u`, NIR's CubaLIF from the old `I`: spikes come one
+///   step earlier than in NIR's reference integration.
+pub fn lava_lif(p: &LifParams) -> Result<Neuron, String> {
+    let tau_mem = p.tau_mem;
+    if tau_mem.is_nan() || tau_mem < 1.0 {
+        return Err(format!(
+            "membrane time constant {tau_mem} is below one time step"
+        ));
+    }
+    let dv = (4096.0 / tau_mem).round() as u32;
+    let (du, syn_gain) = match p.tau_syn {
+        None => (4095, 1.0),
+        Some(t) => {
+            if t.is_nan() || t < 1.0 {
+                return Err(format!("synaptic time constant {t} is below one time step"));
+            }
+            let du = ((4096.0 / t).round() - 1.0).clamp(0.0, 4095.0) as u32;
+            (du, p.w_in / t)
+        }
+    };
+    let gain = p.r / tau_mem * syn_gain;
+    if !(gain > 0.0 && gain.is_finite()) {
+        return Err(format!(
+            "input gain r / tau_mem * w_in / tau_syn = {gain} must be positive"
+        ));
+    }
+    let vth = (LAVA_WEIGHT_SCALE * p.v_threshold / gain).round();
+    if !(1.0..(1u64 << 17) as f64).contains(&vth) {
+        return Err(format!(
+            "threshold {} gives vth = {vth} (256 * v_threshold / gain, gain {gain}), \
+             outside Loihi's 1..=131071",
+            p.v_threshold
+        ));
+    }
+    let total = (64.0 * LAVA_WEIGHT_SCALE * p.v_leak / (tau_mem * gain)).round();
+    let mut bias_exp = 0u32;
+    let mut bias_mant = total;
+    while !(-4096.0..=4095.0).contains(&bias_mant) {
+        bias_exp += 1;
+        if bias_exp > 7 {
+            return Err(format!(
+                "leak potential {} needs a bias of {total}, beyond Loihi's 4095 << 7",
+                p.v_leak
+            ));
+        }
+        bias_mant = (total / f64::from(1u32 << bias_exp)).round();
+    }
+    Ok(Neuron::Lif {
+        du,
+        dv,
+        vth: vth as i64,
+        bias_mant: bias_mant as i64,
+        bias_exp,
+    })
+}
+
+/// Why no topological order exists.
+#[derive(Debug, Clone, PartialEq, Eq)]
+enum OrderError {
+    /// Node indices around a cycle, in edge direction.
+    Cycle(Vec<usize>),
+    /// Nodes that the input does not reach.
+    Unreachable(Vec<usize>),
+}
+
+/// Topological order of `n` nodes over `edges` (file order). Ties go to the node that a
+/// breadth-first walk from `start` reaches first, then to the smaller `key`.
+fn topo_order(
+    n: usize,
+    edges: &[(usize, usize)],
+    start: usize,
+    key: &[&str],
+) -> Result<Vec<usize>, OrderError> {
+    let mut succ = vec![Vec::new(); n];
+    let mut indeg = vec![0usize; n];
+    for &(a, b) in edges {
+        succ[a].push(b);
+        indeg[b] += 1;
+    }
+    let mut rank = vec![usize::MAX; n];
+    let mut queue = VecDeque::from([start]);
+    rank[start] = 0;
+    let mut next = 1;
+    while let Some(v) = queue.pop_front() {
+        for &s in &succ[v] {
+            if rank[s] == usize::MAX {
+                rank[s] = next;
+                next += 1;
+                queue.push_back(s);
+            }
+        }
+    }
+    // Min-heap on (rank, key, index) through Reverse.
+    let mut ready = BinaryHeap::new();
+    for v in 0..n {
+        if indeg[v] == 0 {
+            ready.push(std::cmp::Reverse((rank[v], key[v], v)));
+        }
+    }
+    let mut order = Vec::with_capacity(n);
+    let mut deg = indeg.clone();
+    while let Some(std::cmp::Reverse((_, _, v))) = ready.pop() {
+        order.push(v);
+        for &s in &succ[v] {
+            deg[s] -= 1;
+            if deg[s] == 0 {
+                ready.push(std::cmp::Reverse((rank[s], key[s], s)));
+            }
+        }
+    }
+    if order.len() < n {
+        // Every node left has a predecessor left: walk back until a node repeats.
+        let left: Vec<bool> = (0..n).map(|v| deg[v] > 0).collect();
+        let mut pred = vec![Vec::new(); n];
+        for &(a, b) in edges {
+            if left[a] && left[b] {
+                pred[b].push(a);
+            }
+        }
+        let by_key = |vs: &mut Vec<usize>| vs.sort_by_key(|&v| (rank[v], key[v]));
+        for p in pred.iter_mut() {
+            by_key(p);
+        }
+        let mut v = (0..n)
+            .filter(|&v| left[v])
+            .min_by_key(|&v| (rank[v], key[v]))
+            .unwrap_or(0);
+        let mut path = Vec::new();
+        let mut seen = vec![usize::MAX; n];
+        while seen[v] == usize::MAX {
+            seen[v] = path.len();
+            path.push(v);
+            v = pred[v].first().copied().unwrap_or(v);
+        }
+        let mut cycle = path[seen[v]..].to_vec();
+        cycle.reverse();
+        // Start the report at the cycle's first node in walk order.
+        if let Some(first) = (0..cycle.len()).min_by_key(|&i| (rank[cycle[i]], key[cycle[i]])) {
+            cycle.rotate_left(first);
+        }
+        return Err(OrderError::Cycle(cycle));
+    }
+    let unreachable: Vec<usize> = order
+        .iter()
+        .copied()
+        .filter(|&v| rank[v] == usize::MAX)
+        .collect();
+    if !unreachable.is_empty() {
+        return Err(OrderError::Unreachable(unreachable));
+    }
+    Ok(order)
+}
+
+/// Where a node's value comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Src {
+    NetInput,
+    Layer(usize),
+    /// An `Output` node: not a value anybody may read.
+    Sink,
+}
+
+/// A check of NIR's declared shapes, run once shapes are inferred.
+enum Check {
+    /// The neuron (or scale) parameter arrays of `node` fit the output of `layer`.
+    Params {
+        node: usize,
+        layer: usize,
+        shape: Vec<usize>,
+    },
+    /// An `Output` node's shape matches its source.
+    Output { node: usize, src: Src },
+}
+
+fn import(path: &Path, bytes: Vec<u8>) -> Result<Network, ModelError> {
+    let err = |r: String| nerr(path, r);
+    let file = hdf5_pure::File::from_bytes(bytes)
+        .map_err(|e| err(format!("not a readable HDF5 file: {}", h5(e))))?;
+    let root = file.root();
+    check_version(&root).map_err(err)?;
+    let graph = file
+        .group("node")
+        .map_err(|e| err(format!("no group `node` ({}): not a NIR file", h5(e))))?;
+    if let Ok(t) = graph.dataset("type") {
+        let v = read_value(&t).map_err(|r| err(format!("`node/type`: {r}")))?;
+        if one_string(&v) != Some("NIRGraph") {
+            return Err(err(format!(
+                "`node/type` is {:?}, expected \"NIRGraph\"",
+                v.data
+            )));
+        }
+    }
+    let nodes_group = graph
+        .group("nodes")
+        .map_err(|e| err(format!("no group `node/nodes` ({})", h5(e))))?;
+    let mut names = nodes_group
+        .groups()
+        .map_err(|e| err(format!("cannot list `node/nodes`: {}", h5(e))))?;
+    names.sort();
+    if names.len() > MAX_NODES {
+        return Err(err(format!("{} nodes is absurd", names.len())));
+    }
+    let mut raw = Vec::with_capacity(names.len());
+    for name in &names {
+        let node_err = |r: String| err(format!("node `{name}`: {r}"));
+        let g = nodes_group.group(name).map_err(|e| node_err(h5(e)))?;
+        raw.push(read_node(&g, name).map_err(node_err)?);
+    }
+    let kinds: Vec<Kind> = raw
+        .iter()
+        .map(|n| parse_node(n).map_err(|r| err(format!("node `{}` ({}): {r}", n.name, n.kind))))
+        .collect::<Result<_, _>>()?;
+
+    // Edges.
+    let index: BTreeMap<&str, usize> = names
+        .iter()
+        .enumerate()
+        .map(|(i, n)| (n.as_str(), i))
+        .collect();
+    let pairs = read_edges(&graph).map_err(err)?;
+    if pairs.len() > MAX_NODES * 4 {
+        return Err(err(format!("{} edges is absurd", pairs.len())));
+    }
+    let mut edges: Vec<(usize, usize)> = Vec::with_capacity(pairs.len());
+    for (a, b) in &pairs {
+        let find = |x: &str| {
+            index.get(x).copied().ok_or_else(|| {
+                err(format!(
+                    "edge `{a}` -> `{b}` names node `{x}`, which the file does not define (dangling edge)"
+                ))
+            })
+        };
+        let e = (find(a)?, find(b)?);
+        if edges.contains(&e) {
+            return Err(err(format!("edge `{a}` -> `{b}` is listed twice")));
+        }
+        edges.push(e);
+    }
+
+    // The input.
+    let inputs: Vec<usize> = (0..kinds.len())
+        .filter(|&i| matches!(kinds[i], Kind::Input(_)))
+        .collect();
+    let (start, input) = match inputs.as_slice() {
+        [i] => match kinds[*i] {
+            Kind::Input(s) => (*i, s),
+            _ => unreachable!("filtered on Input"),
+        },
+        [] => return Err(err("the graph has no Input node".into())),
+        many => {
+            return Err(err(format!(
+                "the graph has {} Input nodes ({}); neurochip supports one",
+                many.len(),
+                many.iter()
+                    .map(|&i| format!("`{}`", names[i]))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )))
+        }
+    };
+    let mut outdeg = vec![0usize; kinds.len()];
+    let mut preds = vec![Vec::new(); kinds.len()];
+    for &(a, b) in &edges {
+        outdeg[a] += 1;
+        preds[b].push(a);
+    }
+    if !preds[start].is_empty() {
+        return Err(err(format!(
+            "Input node `{}` has incoming edges",
+            names[start]
+        )));
+    }
+    for (i, k) in kinds.iter().enumerate() {
+        if matches!(k, Kind::Output(_)) && outdeg[i] > 0 {
+            return Err(err(format!(
+                "Output node `{}` has outgoing edges",
+                names[i]
+            )));
+        }
+    }
+    let keys: Vec<&str> = names.iter().map(String::as_str).collect();
+    let order = topo_order(kinds.len(), &edges, start, &keys).map_err(|e| match e {
+        OrderError::Cycle(c) => {
+            let mut path: Vec<String> = c.iter().map(|&v| format!("`{}`", names[v])).collect();
+            path.push(format!("`{}`", names[c[0]]));
+            err(format!(
+                "node `{}` is on a cycle ({}); recurrent graphs are not supported",
+                names[c[0]],
+                path.join(" -> ")
+            ))
+        }
+        OrderError::Unreachable(u) => err(format!(
+            "node `{}` is not reachable from the input `{}`{}",
+            names[u[0]],
+            names[start],
+            if u.len() > 1 {
+                format!(" ({} such nodes)", u.len())
+            } else {
+                String::new()
+            }
+        )),
+    })?;
+    let mut pos = vec![0; kinds.len()];
+    for (p, &v) in order.iter().enumerate() {
+        pos[v] = p;
+    }
+    for p in preds.iter_mut() {
+        p.sort_by_key(|&v| pos[v]);
+    }
+
+    // Layers.
+    let mut layers: Vec<Layer> = Vec::new();
+    let mut src = vec![Src::Sink; kinds.len()];
+    let mut checks = Vec::new();
+    let mut declared: Vec<(usize, usize, Vec<usize>)> = Vec::new(); // (node, layer, dims)
+    let mut from_node: Vec<usize> = Vec::new(); // layer -> node that created it
+    let blank = |name: &str, op: Op, neuron: Neuron, inputs: Vec<usize>| Layer {
+        name: name.to_string(),
+        op,
+        neuron,
+        quant: None,
+        inputs,
+        in_shape: input,
+        out_shape: input,
+        weight: None,
+        bias: None,
+    };
+    for &v in &order {
+        let name = &names[v];
+        let layer_inputs = |src: &[Src]| -> Result<Vec<usize>, ModelError> {
+            let s: Vec<Src> = preds[v].iter().map(|&p| src[p]).collect();
+            if s.is_empty() {
+                return Err(err(format!("node `{name}` has no input")));
+            }
+            if s.contains(&Src::NetInput) {
+                if s.len() > 1 {
+                    return Err(err(format!(
+                        "node `{name}` sums the network input with other nodes, which neurochip cannot represent"
+                    )));
+                }
+                return Ok(vec![]);
+            }
+            Ok(s.iter()
+                .filter_map(|x| match x {
+                    Src::Layer(l) => Some(*l),
+                    _ => None,
+                })
+                .collect())
+        };
+        match &kinds[v] {
+            Kind::Input(_) => src[v] = Src::NetInput,
+            Kind::Output(_) => {
+                for &p in &preds[v] {
+                    checks.push(Check::Output {
+                        node: v,
+                        src: src[p],
+                    });
+                }
+                src[v] = Src::Sink;
+            }
+            Kind::Neuron {
+                neuron,
+                param_shape,
+            } => {
+                let fuse = match preds[v].as_slice() {
+                    [p] => match src[*p] {
+                        Src::Layer(l)
+                            if from_node[l] == *p
+                                && outdeg[*p] == 1
+                                && layers[l].neuron == Neuron::None
+                                && matches!(
+                                    layers[l].op,
+                                    Op::Conv2d(_) | Op::Linear(_) | Op::Pool(_)
+                                ) =>
+                        {
+                            Some(l)
+                        }
+                        _ => None,
+                    },
+                    _ => None,
+                };
+                let l = match fuse {
+                    Some(l) => {
+                        layers[l].neuron = neuron.clone();
+                        l
+                    }
+                    None => {
+                        let inputs = layer_inputs(&src)?;
+                        layers.push(blank(
+                            name,
+                            Op::Scale { factors: vec![1.0] },
+                            neuron.clone(),
+                            inputs,
+                        ));
+                        from_node.push(v);
+                        layers.len() - 1
+                    }
+                };
+                checks.push(Check::Params {
+                    node: v,
+                    layer: l,
+                    shape: param_shape.clone(),
+                });
+                src[v] = Src::Layer(l);
+            }
+            Kind::Op {
+                op,
+                weight,
+                bias,
+                declared_in,
+                param_shape,
+            } => {
+                let inputs = layer_inputs(&src)?;
+                let mut layer = blank(name, op.clone(), Neuron::None, inputs);
+                layer.weight = weight.clone();
+                layer.bias = bias.clone();
+                layers.push(layer);
+                from_node.push(v);
+                let l = layers.len() - 1;
+                if let Some(d) = declared_in {
+                    declared.push((v, l, d.clone()));
+                }
+                if let Some(s) = param_shape {
+                    if s.iter().product::<usize>() > 1 {
+                        checks.push(Check::Params {
+                            node: v,
+                            layer: l,
+                            shape: s.clone(),
+                        });
+                    }
+                }
+                src[v] = Src::Layer(l);
+            }
+        }
+    }
+    if layers.is_empty() {
+        return Err(err("the graph has no computing node".into()));
+    }
+
+    infer_shapes(path, input, &mut layers).map_err(|e| match e {
+        ModelError::Layer { layer, reason, .. } => err(format!("node `{layer}`: {reason}")),
+        other => other,
+    })?;
+
+    // NIR's own shapes must agree with the inferred ones.
+    for (l, layer) in layers.iter().enumerate() {
+        let node = &names[from_node[l]];
+        if let (Some(w), Some(want)) = (&layer.weight, weight_shape(layer)) {
+            if w.shape != want {
+                return Err(err(format!(
+                    "node `{node}`: `weight` has shape {:?}, but the input {} needs {want:?}",
+                    w.shape, layer.in_shape
+                )));
+            }
+        }
+    }
+    for (v, l, dims) in &declared {
+        let layer = &layers[*l];
+        let ok = match &layer.op {
+            Op::Conv2d(_) => dims.as_slice() == [layer.in_shape.h, layer.in_shape.w],
+            _ => {
+                dims.iter().product::<usize>() == layer.in_shape.len()
+                    && (dims.len() != 3 || shape_from_dims(dims) == Ok(layer.in_shape))
+            }
+        };
+        if !ok {
+            return Err(err(format!(
+                "node `{}`: NIR declares input {:?}, but the graph gives {}",
+                names[*v], dims, layer.in_shape
+            )));
+        }
+    }
+    for c in &checks {
+        match c {
+            Check::Params { node, layer, shape } => {
+                let out = layers[*layer].out_shape;
+                let n: usize = shape.iter().product();
+                let per_channel = matches!(kinds[*node], Kind::Op { .. }) && n == out.c;
+                let ok = n == 1
+                    || per_channel
+                    || (n == out.len() && (shape.len() != 3 || shape_from_dims(shape) == Ok(out)));
+                if !ok {
+                    return Err(err(format!(
+                        "node `{}`: parameter arrays have shape {shape:?}, but its input is {out}",
+                        names[*node]
+                    )));
+                }
+            }
+            Check::Output { node, src } => {
+                let Kind::Output(dims) = &kinds[*node] else {
+                    continue;
+                };
+                let got = match src {
+                    Src::Layer(l) => layers[*l].out_shape,
+                    _ => input,
+                };
+                let ok = dims.is_empty()
+                    || (dims.iter().product::<usize>() == got.len()
+                        && (dims.len() != 3 || shape_from_dims(dims) == Ok(got)));
+                if !ok {
+                    return Err(err(format!(
+                        "Output node `{}` declares shape {dims:?}, but receives {got}",
+                        names[*node]
+                    )));
+                }
+            }
+        }
+    }
+
+    Ok(Network {
+        name: path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default(),
+        source: path.to_path_buf(),
+        input,
+        layers,
+        seed: None,
+    })
+}
+
+fn check_version(root: &Group) -> Result<(), String> {
+    let version = if root.datasets().map_err(h5)?.iter().any(|d| d == "version") {
+        let v = read_value(&root.dataset("version").map_err(h5)?)
+            .map_err(|r| format!("`version`: {r}"))?;
+        Some(
+            one_string(&v)
+                .ok_or("`version` is not a single string")?
+                .to_string(),
+        )
+    } else {
+        root.attrs()
+            .map_err(h5)?
+            .get("version")
+            .and_then(|a| a.as_str().map(str::to_string))
+    };
+    if let Some(v) = version {
+        let major = v
+            .trim()
+            .split('.')
+            .next()
+            .and_then(|m| m.parse::<u64>().ok());
+        match major {
+            Some(m) if m <= MAX_MAJOR_VERSION => {}
+            _ => {
+                return Err(format!(
+                    "NIR version `{v}` is not supported (this build reads 0.x and 1.x)"
+                ))
+            }
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn order(n: usize, edges: &[(usize, usize)], key: &[&str]) -> Result<Vec<usize>, OrderError> {
+        topo_order(n, edges, 0, key)
+    }
+
+    #[test]
+    fn topo_order_follows_edges_not_names() {
+        // 0 -> 3 -> 1 -> 2, names sorted the other way.
+        let key = ["in", "b", "a", "c"];
+        assert_eq!(
+            order(4, &[(0, 3), (3, 1), (1, 2)], &key),
+            Ok(vec![0, 3, 1, 2])
+        );
+    }
+
+    #[test]
+    fn topo_order_breaks_ties_by_walk_then_name() {
+        // 0 feeds 2 then 1 (file order); both feed 3.
+        let key = ["in", "a", "b", "z"];
+        assert_eq!(
+            order(4, &[(0, 2), (0, 1), (2, 3), (1, 3)], &key),
+            Ok(vec![0, 2, 1, 3])
+        );
+        // Same graph, edges listed the other way round.
+        assert_eq!(
+            order(4, &[(0, 1), (0, 2), (1, 3), (2, 3)], &key),
+            Ok(vec![0, 1, 2, 3])
+        );
+    }
+
+    #[test]
+    fn topo_order_reports_the_cycle() {
+        // 0 -> 1 -> 2 -> 3 -> 1, 3 -> 4.
+        let key = ["in", "a", "b", "c", "out"];
+        assert_eq!(
+            order(5, &[(0, 1), (1, 2), (2, 3), (3, 1), (3, 4)], &key),
+            Err(OrderError::Cycle(vec![1, 2, 3]))
+        );
+        assert_eq!(
+            order(2, &[(0, 1), (1, 1)], &["in", "a"]),
+            Err(OrderError::Cycle(vec![1]))
+        );
+    }
+
+    #[test]
+    fn topo_order_reports_unreachable_nodes() {
+        let key = ["in", "a", "island"];
+        assert_eq!(
+            order(3, &[(0, 1)], &key),
+            Err(OrderError::Unreachable(vec![2]))
+        );
+    }
+
+    #[test]
+    fn lif_conversion_matches_the_formulas() {
+        // LIF with r = tau: gain 1, vth = 256 * v_threshold.
+        let n = lava_lif(&LifParams {
+            tau_mem: 10.0,
+            tau_syn: None,
+            r: 10.0,
+            v_leak: 0.0,
+            v_threshold: 1.0,
+            w_in: 1.0,
+        })
+        .unwrap();
+        assert_eq!(
+            n,
+            Neuron::Lif {
+                du: 4095,
+                dv: 410,
+                vth: 256,
+                bias_mant: 0,
+                bias_exp: 0
+            }
+        );
+        // CubaLIF: du = round(4096 / 5) - 1 = 818, dv = round(4096 / 20) = 205,
+        // gain = (20 / 20) * (5 / 5) = 1.
+        let n = lava_lif(&LifParams {
+            tau_mem: 20.0,
+            tau_syn: Some(5.0),
+            r: 20.0,
+            v_leak: 0.0,
+            v_threshold: 2.0,
+            w_in: 5.0,
+        })
+        .unwrap();
+        assert_eq!(
+            n,
+            Neuron::Lif {
+                du: 818,
+                dv: 205,
+                vth: 512,
+                bias_mant: 0,
+                bias_exp: 0
+            }
+        );
+        // r = 1, tau = 4: gain 1/4, so vth = 256 * 4 * 0.5 = 512; leak 0.25 gives
+        // 64 * 256 * 0.25 / (4 * 0.25) = 4096 -> mantissa 2048, exponent 1.
+        let n = lava_lif(&LifParams {
+            tau_mem: 4.0,
+            tau_syn: None,
+            r: 1.0,
+            v_leak: 0.25,
+            v_threshold: 0.5,
+            w_in: 1.0,
+        })
+        .unwrap();
+        assert_eq!(
+            n,
+            Neuron::Lif {
+                du: 4095,
+                dv: 1024,
+                vth: 512,
+                bias_mant: 2048,
+                bias_exp: 1
+            }
+        );
+    }
+
+    #[test]
+    fn lif_conversion_rejects_impossible_values() {
+        let base = LifParams {
+            tau_mem: 10.0,
+            tau_syn: None,
+            r: 10.0,
+            v_leak: 0.0,
+            v_threshold: 1.0,
+            w_in: 1.0,
+        };
+        for bad in [
+            LifParams {
+                tau_mem: 0.5,
+                ..base
+            },
+            LifParams { r: 0.0, ..base },
+            LifParams {
+                v_threshold: 1e6,
+                ..base
+            },
+            LifParams {
+                v_threshold: 0.0,
+                ..base
+            },
+            LifParams {
+                v_leak: 1e9,
+                ..base
+            },
+            LifParams {
+                tau_syn: Some(0.1),
+                ..base
+            },
+        ] {
+            assert!(lava_lif(&bad).is_err(), "{bad:?}");
+        }
+    }
+
+    #[test]
+    fn uniform_parameters_must_agree() {
+        assert_eq!(uniform("r", &[2.0, 2.0, 2.0]), Ok(2.0));
+        let e = uniform("v_threshold", &[1.0, 1.5]).unwrap_err();
+        assert!(e.contains("v_threshold") && e.contains("differs"), "{e}");
+        assert!(uniform("r", &[]).is_err());
+    }
+
+    #[test]
+    fn shapes_from_nir_dims() {
+        assert_eq!(shape_from_dims(&[10]), Ok(Shape::new(10, 1, 1)));
+        assert_eq!(shape_from_dims(&[2, 3, 4]), Ok(Shape::new(2, 3, 4)));
+        assert_eq!(shape_from_dims(&[1, 2, 3, 4]), Ok(Shape::new(2, 3, 4)));
+        assert!(shape_from_dims(&[3, 4]).is_err());
+        assert!(shape_from_dims(&[2, 2, 3, 4]).is_err());
+    }
+
+    fn node(kind: &str, fields: &[(&str, Vec<usize>, Vec<f64>)]) -> RawNode {
+        RawNode {
+            name: "n".into(),
+            kind: kind.into(),
+            fields: fields
+                .iter()
+                .map(|(k, s, d)| {
+                    (
+                        k.to_string(),
+                        Value {
+                            shape: s.clone(),
+                            data: Data::Num(d.clone()),
+                        },
+                    )
+                })
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn conv_with_zero_bias_has_no_bias() {
+        let fields = |bias: Vec<f64>| {
+            vec![
+                ("weight", vec![2, 1, 3, 1], vec![0.5; 6]),
+                ("bias", vec![2], bias),
+                ("stride", vec![2], vec![1.0, 2.0]),
+                ("padding", vec![], vec![1.0]),
+                ("dilation", vec![2], vec![1.0, 1.0]),
+                ("groups", vec![], vec![1.0]),
+            ]
+        };
+        let Kind::Op { op, bias, .. } =
+            parse_node(&node("Conv2d", &fields(vec![0.0, 0.0]))).unwrap()
+        else {
+            panic!("not an op");
+        };
+        assert_eq!(bias, None);
+        let Op::Conv2d(c) = op else { panic!() };
+        assert_eq!(
+            (c.kernel, c.stride, c.padding, c.bias),
+            ([3, 1], [1, 2], Padding::Explicit([1, 1]), false)
+        );
+        let Kind::Op { bias, .. } = parse_node(&node("Conv2d", &fields(vec![0.0, 0.5]))).unwrap()
+        else {
+            panic!("not an op");
+        };
+        assert_eq!(bias, Some(vec![0.0, 0.5]));
+    }
+
+    #[test]
+    fn bad_node_parameters_are_errors() {
+        let e = parse_node(&node("Delay", &[("delay", vec![1], vec![1.0])])).unwrap_err();
+        assert!(e.contains("`Delay` is not supported"), "{e}");
+        let e = parse_node(&node("Linear", &[("weight", vec![4], vec![1.0; 4])])).unwrap_err();
+        assert!(e.contains("[out, in]"), "{e}");
+        let e = parse_node(&node(
+            "IF",
+            &[
+                ("r", vec![2], vec![1.0, 1.0]),
+                ("v_threshold", vec![2], vec![1.0, 2.0]),
+            ],
+        ))
+        .unwrap_err();
+        assert!(e.contains("differs"), "{e}");
+        let e = parse_node(&node(
+            "IF",
+            &[
+                ("r", vec![1], vec![1.0]),
+                ("v_threshold", vec![1], vec![1.0]),
+                ("v_reset", vec![1], vec![-1.0]),
+            ],
+        ))
+        .unwrap_err();
+        assert!(e.contains("v_reset"), "{e}");
+        let e = parse_node(&node(
+            "SumPool2d",
+            &[("kernel_size", vec![2], vec![2.5, 2.0])],
+        ))
+        .unwrap_err();
+        assert!(e.contains("kernel_size"), "{e}");
+    }
+
+    #[test]
+    fn if_threshold_is_divided_by_r() {
+        let k = parse_node(&node(
+            "IF",
+            &[
+                ("r", vec![3], vec![2.0; 3]),
+                ("v_threshold", vec![3], vec![3.0; 3]),
+            ],
+        ))
+        .unwrap();
+        let Kind::Neuron {
+            neuron,
+            param_shape,
+        } = k
+        else {
+            panic!()
+        };
+        assert_eq!(param_shape, vec![3]);
+        assert_eq!(
+            neuron,
+            Neuron::If {
+                threshold: 1.5,
+                reset: Reset::Subtract,
+                min_v: None,
+                multi_spike: false
+            }
+        );
+    }
+}
