@@ -157,20 +157,30 @@ fn h5(e: hdf5_pure::Error) -> String {
     }
 }
 
-/// Reads one dataset, refusing absurd sizes before allocating.
-fn read_value(ds: &Dataset) -> Result<Value, String> {
+/// Reads one dataset, refusing absurd sizes before allocating: at most
+/// [`MAX_ELEMENTS`], and no more bytes than deflate (at most about 1032:1) could have
+/// packed into a file of `file_len` bytes.
+fn read_value(ds: &Dataset, file_len: u64) -> Result<Value, String> {
     let shape = ds.shape().map_err(h5)?;
     let mut n: u64 = 1;
     for &d in &shape {
         n = n.saturating_mul(d);
     }
-    if n > MAX_ELEMENTS {
+    let dtype = ds.dtype().map_err(h5)?;
+    let size: u64 = match dtype {
+        DType::F64 | DType::I64 | DType::U64 => 8,
+        DType::F32 | DType::I32 | DType::U32 => 4,
+        DType::I16 | DType::U16 => 2,
+        _ => 1,
+    };
+    let room = file_len.saturating_mul(1032).saturating_add(1 << 16);
+    if n > MAX_ELEMENTS || n.saturating_mul(size) > room {
         return Err(format!(
-            "dataset claims shape {shape:?} ({n} elements, more than {MAX_ELEMENTS})"
+            "dataset claims shape {shape:?} ({n} elements), more than the file can hold"
         ));
     }
     let shape: Vec<usize> = shape.iter().map(|&d| d as usize).collect();
-    let data = match ds.dtype().map_err(h5)? {
+    let data = match dtype {
         DType::VariableLengthString => Data::Str(
             ds.read_vlen_strings(
                 VlenStringReadOptions::new()
@@ -212,12 +222,12 @@ fn one_string(v: &Value) -> Option<&str> {
 }
 
 /// Reads one node group.
-fn read_node(group: &Group, name: &str) -> Result<RawNode, String> {
+fn read_node(group: &Group, name: &str, len: u64) -> Result<RawNode, String> {
     let subgroups = group.groups().map_err(h5)?;
     let mut fields = BTreeMap::new();
     for d in group.datasets().map_err(h5)? {
         let ds = group.dataset(&d).map_err(h5)?;
-        let v = read_value(&ds).map_err(|r| format!("field `{d}`: {r}"))?;
+        let v = read_value(&ds, len).map_err(|r| format!("field `{d}`: {r}"))?;
         if let Data::Num(x) = &v.data {
             if let Some(i) = x.iter().position(|v| !v.is_finite()) {
                 return Err(format!(
@@ -243,10 +253,10 @@ fn read_node(group: &Group, name: &str) -> Result<RawNode, String> {
 }
 
 /// Reads the `(source, destination)` pairs of a graph group.
-fn read_edges(graph: &Group) -> Result<Vec<(String, String)>, String> {
+fn read_edges(graph: &Group, len: u64) -> Result<Vec<(String, String)>, String> {
     let datasets = graph.datasets().map_err(h5)?;
     if datasets.iter().any(|d| d == "edges") {
-        let v = read_value(&graph.dataset("edges").map_err(h5)?)
+        let v = read_value(&graph.dataset("edges").map_err(h5)?, len)
             .map_err(|r| format!("`edges`: {r}"))?;
         let Data::Str(names) = v.data else {
             return Err("`edges` is not an array of node names".into());
@@ -273,6 +283,7 @@ fn read_edges(graph: &Group) -> Result<Vec<(String, String)>, String> {
             let v = read_value(
                 &g.dataset(k)
                     .map_err(|e| format!("`edges/{k}`: {}", h5(e)))?,
+                len,
             )
             .map_err(|r| format!("`edges/{k}`: {r}"))?;
             match v.data {
@@ -422,7 +433,8 @@ fn uniform(f: &str, x: &[f64]) -> Result<f64, String> {
 
 fn shape_from_dims(dims: &[usize]) -> Result<Shape, String> {
     let mut d = dims;
-    while d.len() > 3 && d[0] == 1 {
+    // Leading 1s (a batch or time axis) of a rank-2 or rank-4+ shape carry nothing.
+    while (d.len() == 2 || d.len() > 3) && d[0] == 1 {
         d = &d[1..];
     }
     match *d {
@@ -875,15 +887,16 @@ enum Check {
 
 fn import(path: &Path, bytes: Vec<u8>) -> Result<Network, ModelError> {
     let err = |r: String| nerr(path, r);
+    let len = bytes.len() as u64;
     let file = hdf5_pure::File::from_bytes(bytes)
         .map_err(|e| err(format!("not a readable HDF5 file: {}", h5(e))))?;
     let root = file.root();
-    check_version(&root).map_err(err)?;
+    check_version(&root, len).map_err(err)?;
     let graph = file
         .group("node")
         .map_err(|e| err(format!("no group `node` ({}): not a NIR file", h5(e))))?;
     if let Ok(t) = graph.dataset("type") {
-        let v = read_value(&t).map_err(|r| err(format!("`node/type`: {r}")))?;
+        let v = read_value(&t, len).map_err(|r| err(format!("`node/type`: {r}")))?;
         if one_string(&v) != Some("NIRGraph") {
             return Err(err(format!(
                 "`node/type` is {:?}, expected \"NIRGraph\"",
@@ -905,7 +918,7 @@ fn import(path: &Path, bytes: Vec<u8>) -> Result<Network, ModelError> {
     for name in &names {
         let node_err = |r: String| err(format!("node `{name}`: {r}"));
         let g = nodes_group.group(name).map_err(|e| node_err(h5(e)))?;
-        raw.push(read_node(&g, name).map_err(node_err)?);
+        raw.push(read_node(&g, name, len).map_err(node_err)?);
     }
     let kinds: Vec<Kind> = raw
         .iter()
@@ -918,7 +931,7 @@ fn import(path: &Path, bytes: Vec<u8>) -> Result<Network, ModelError> {
         .enumerate()
         .map(|(i, n)| (n.as_str(), i))
         .collect();
-    let pairs = read_edges(&graph).map_err(err)?;
+    let pairs = read_edges(&graph, len).map_err(err)?;
     if pairs.len() > MAX_NODES * 4 {
         return Err(err(format!("{} edges is absurd", pairs.len())));
     }
@@ -1158,7 +1171,10 @@ fn import(path: &Path, bytes: Vec<u8>) -> Result<Network, ModelError> {
     for (v, l, dims) in &declared {
         let layer = &layers[*l];
         let ok = match &layer.op {
-            Op::Conv2d(_) => dims.as_slice() == [layer.in_shape.h, layer.in_shape.w],
+            Op::Conv2d(_) => {
+                let s = layer.in_shape;
+                dims.as_slice() == [s.h, s.w] || dims.as_slice() == [s.c, s.h, s.w]
+            }
             _ => {
                 dims.iter().product::<usize>() == layer.in_shape.len()
                     && (dims.len() != 3 || shape_from_dims(dims) == Ok(layer.in_shape))
@@ -1220,9 +1236,9 @@ fn import(path: &Path, bytes: Vec<u8>) -> Result<Network, ModelError> {
     })
 }
 
-fn check_version(root: &Group) -> Result<(), String> {
+fn check_version(root: &Group, len: u64) -> Result<(), String> {
     let version = if root.datasets().map_err(h5)?.iter().any(|d| d == "version") {
-        let v = read_value(&root.dataset("version").map_err(h5)?)
+        let v = read_value(&root.dataset("version").map_err(h5)?, len)
             .map_err(|r| format!("`version`: {r}"))?;
         Some(
             one_string(&v)

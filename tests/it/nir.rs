@@ -353,3 +353,324 @@ fn corrupt_files_never_panic() {
     assert!(errors > 0);
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+/// A NIR-shaped HDF5 file written with hdf5-pure's own writer, for error cases the Python
+/// fixtures do not cover.
+#[derive(Default)]
+struct Graph {
+    version: Option<&'static str>,
+    version_attr: bool,
+    nodes: Vec<RawNode>,
+    edges: Vec<(String, String)>,
+    src_dst: bool,
+}
+
+/// Name, type, parameters.
+type RawNode = (String, String, Vec<(String, Field)>);
+
+enum Field {
+    Num(Vec<u64>, Vec<f64>),
+    Str(&'static str),
+}
+
+fn num(shape: &[u64], data: &[f64]) -> Field {
+    Field::Num(shape.to_vec(), data.to_vec())
+}
+
+impl Graph {
+    fn new() -> Graph {
+        Graph {
+            version: Some("1.0.8"),
+            ..Graph::default()
+        }
+    }
+
+    fn node(mut self, name: &str, kind: &str, fields: Vec<(&str, Field)>) -> Graph {
+        let fields = fields
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect();
+        self.nodes.push((name.into(), kind.into(), fields));
+        self
+    }
+
+    fn input(self, name: &str, shape: &[f64]) -> Graph {
+        self.node(
+            name,
+            "Input",
+            vec![("shape", num(&[shape.len() as u64], shape))],
+        )
+    }
+
+    fn output(self, name: &str, shape: &[f64]) -> Graph {
+        self.node(
+            name,
+            "Output",
+            vec![("shape", num(&[shape.len() as u64], shape))],
+        )
+    }
+
+    fn linear(self, name: &str, out: u64, inp: u64) -> Graph {
+        let w = vec![0.25; (out * inp) as usize];
+        self.node(name, "Linear", vec![("weight", num(&[out, inp], &w))])
+    }
+
+    fn if_node(self, name: &str, n: u64) -> Graph {
+        let ones = vec![1.0; n as usize];
+        self.node(
+            name,
+            "IF",
+            vec![
+                ("r", num(&[n], &ones)),
+                ("v_threshold", num(&[n], &ones)),
+                ("v_reset", num(&[n], &vec![0.0; n as usize])),
+            ],
+        )
+    }
+
+    fn edge(mut self, a: &str, b: &str) -> Graph {
+        self.edges.push((a.into(), b.into()));
+        self
+    }
+
+    fn chain(mut self, names: &[&str]) -> Graph {
+        for p in names.windows(2) {
+            self = self.edge(p[0], p[1]);
+        }
+        self
+    }
+
+    fn write(&self, dir: &Path, file: &str) -> PathBuf {
+        let mut fb = hdf5_pure::FileBuilder::new();
+        if let Some(v) = self.version {
+            if self.version_attr {
+                fb.set_attr("version", hdf5_pure::AttrValue::String(v.into()));
+            } else {
+                fb.create_dataset("version").with_vlen_strings(&[v]);
+            }
+        }
+        let mut g = fb.create_group("node");
+        g.create_dataset("type").with_vlen_strings(&["NIRGraph"]);
+        let mut nodes = g.create_group("nodes");
+        for (name, kind, fields) in &self.nodes {
+            let mut ng = nodes.create_group(name);
+            ng.create_dataset("type")
+                .with_vlen_strings(&[kind.as_str()]);
+            for (k, v) in fields {
+                match v {
+                    Field::Num(shape, data) => {
+                        ng.create_dataset(k).with_f64_data(data).with_shape(shape);
+                    }
+                    Field::Str(s) => {
+                        ng.create_dataset(k).with_vlen_strings(&[s]);
+                    }
+                }
+            }
+            nodes.add_group(ng.finish());
+        }
+        g.add_group(nodes.finish());
+        if self.src_dst {
+            let mut e = g.create_group("edges");
+            let src: Vec<&str> = self.edges.iter().map(|p| p.0.as_str()).collect();
+            let dst: Vec<&str> = self.edges.iter().map(|p| p.1.as_str()).collect();
+            e.create_dataset("src").with_vlen_strings(&src);
+            e.create_dataset("dst").with_vlen_strings(&dst);
+            g.add_group(e.finish());
+        } else {
+            let flat: Vec<&str> = self
+                .edges
+                .iter()
+                .flat_map(|p| [p.0.as_str(), p.1.as_str()])
+                .collect();
+            g.create_dataset("edges")
+                .with_vlen_strings(&flat)
+                .with_shape(&[self.edges.len() as u64, 2]);
+        }
+        fb.add_group(g.finish());
+        let path = dir.join(file);
+        std::fs::write(&path, fb.finish().unwrap()).unwrap();
+        path
+    }
+}
+
+/// input [8] -> fc (6x8) -> spk -> output [6].
+fn mlp() -> Graph {
+    Graph::new()
+        .input("input", &[8.0])
+        .linear("fc", 6, 8)
+        .if_node("spk", 6)
+        .output("output", &[6.0])
+        .chain(&["input", "fc", "spk", "output"])
+}
+
+#[test]
+fn rust_written_graph_loads_with_either_edge_layout() {
+    let dir = scratch("layouts");
+    for (src_dst, attr) in [(false, false), (true, true)] {
+        let mut g = mlp();
+        g.src_dst = src_dst;
+        g.version_attr = attr;
+        let net = load_nir(&g.write(&dir, "mlp.nir")).unwrap();
+        assert_eq!(names(&net), ["fc"]);
+        assert_eq!(net.input, Shape::new(8, 1, 1));
+        assert_eq!(net.layers[0].neuron, if_neuron(1.0));
+    }
+    // No version at all is accepted (older writers).
+    let mut g = mlp();
+    g.version = None;
+    assert!(load_nir(&g.write(&dir, "noversion.nir")).is_ok());
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn neuron_stays_separate_when_its_weight_layer_fans_out() {
+    let dir = scratch("fanout");
+    let g = mlp().output("raw", &[6.0]).edge("fc", "raw");
+    let net = load_nir(&g.write(&dir, "fanout.nir")).unwrap();
+    assert_eq!(names(&net), ["fc", "spk"]);
+    assert_eq!(net.layers[0].neuron, Neuron::None);
+    assert_eq!(net.layers[1].op, Op::Scale { factors: vec![1.0] });
+    assert_eq!(net.layers[1].neuron, if_neuron(1.0));
+    assert_eq!(net.layers[1].inputs, vec![0]);
+    // `Network::outputs` lists layers nobody reads: the `raw` tap on `fc` is not one.
+    assert_eq!(net.outputs(), vec![1]);
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn inconsistent_graphs_are_errors_naming_the_node() {
+    let dir = scratch("bad");
+    let conv = |input_shape: &[f64]| {
+        Graph::new()
+            .input("input", &[1.0, 8.0, 8.0])
+            .node(
+                "conv",
+                "Conv2d",
+                vec![
+                    ("weight", num(&[2, 1, 3, 3], &[0.5; 18])),
+                    ("bias", num(&[2], &[0.0, 0.0])),
+                    ("stride", num(&[2], &[1.0, 1.0])),
+                    ("padding", Field::Str("full")),
+                    ("dilation", num(&[2], &[1.0, 1.0])),
+                    ("groups", num(&[], &[1.0])),
+                    ("input_shape", num(&[2], input_shape)),
+                ],
+            )
+            .output("output", &[2.0, 6.0, 6.0])
+            .chain(&["input", "conv", "output"])
+    };
+    let mut version2 = mlp();
+    version2.version = Some("2.0.0");
+    let cases: Vec<(&str, Graph, &[&str])> = vec![
+        (
+            "output_shape",
+            mlp().node("output", "Output", vec![("shape", num(&[1], &[5.0]))]),
+            &["`output`", "[5]", "6x1x1"],
+        ),
+        (
+            "in_features",
+            Graph::new()
+                .input("input", &[8.0])
+                .linear("fc", 6, 7)
+                .output("output", &[6.0])
+                .chain(&["input", "fc", "output"]),
+            &["`fc`", "[6, 7]", "[6, 8]"],
+        ),
+        ("padding", conv(&[8.0, 8.0]), &["`conv`", "padding", "full"]),
+        (
+            "two_inputs",
+            mlp().input("input2", &[8.0]).edge("input2", "fc"),
+            &["2 Input nodes", "`input2`"],
+        ),
+        (
+            "no_input",
+            Graph::new()
+                .linear("fc", 6, 8)
+                .output("output", &[6.0])
+                .chain(&["fc", "output"]),
+            &["no Input"],
+        ),
+        (
+            "input_sum",
+            Graph::new()
+                .input("input", &[8.0])
+                .linear("fc1", 8, 8)
+                .linear("fc2", 8, 8)
+                .output("output", &[8.0])
+                .chain(&["input", "fc1", "fc2", "output"])
+                .edge("input", "fc2"),
+            &["`fc2`", "network input"],
+        ),
+        ("version", version2, &["version `2.0.0`"]),
+        (
+            "island",
+            mlp().linear("island", 3, 3),
+            &["`island`", "not reachable"],
+        ),
+        (
+            "nested",
+            mlp().node("sub", "NIRGraph", vec![]).edge("spk", "sub"),
+            &["`sub`", "`NIRGraph` is not supported"],
+        ),
+        (
+            "duplicate_edge",
+            mlp().edge("fc", "spk"),
+            &["`fc` -> `spk`", "twice"],
+        ),
+        (
+            "neuron_shape",
+            Graph::new()
+                .input("input", &[8.0])
+                .linear("fc", 6, 8)
+                .if_node("spk", 5)
+                .output("output", &[6.0])
+                .chain(&["input", "fc", "spk", "output"]),
+            &["`spk`", "[5]", "6x1x1"],
+        ),
+        (
+            "missing_weight",
+            mlp().node("fc", "Linear", vec![]),
+            &["`fc`", "missing field `weight`"],
+        ),
+        (
+            "output_feeds",
+            mlp().linear("after", 6, 6).edge("output", "after"),
+            &["Output node `output` has outgoing edges"],
+        ),
+    ];
+    for (tag, mut g, wants) in cases {
+        // A later node with the same name replaces the earlier one.
+        let mut seen = std::collections::BTreeMap::new();
+        for n in g.nodes.drain(..) {
+            seen.insert(n.0.clone(), n);
+        }
+        g.nodes = seen.into_values().collect();
+        let path = g.write(&dir, &format!("{tag}.nir"));
+        let e = nir_error(&path);
+        for w in wants {
+            assert!(e.contains(w), "{tag}: `{w}` not in: {e}");
+        }
+    }
+    // A conv whose declared input_shape disagrees with the graph.
+    let mut g = conv(&[9.0, 9.0]);
+    g.nodes[1].2[3] = ("padding".into(), num(&[2], &[0.0, 0.0]));
+    let e = nir_error(&g.write(&dir, "conv_input.nir"));
+    assert!(
+        e.contains("`conv`") && e.contains("[9, 9]") && e.contains("1x8x8"),
+        "{e}"
+    );
+    // ... and with the right one it loads, zero bias dropped.
+    let mut g = conv(&[8.0, 8.0]);
+    g.nodes[1].2[3] = ("padding".into(), Field::Str("valid"));
+    let net = load_nir(&g.write(&dir, "conv_ok.nir")).unwrap();
+    assert_eq!(net.layers[0].out_shape, Shape::new(2, 6, 6));
+    assert_eq!(net.layers[0].bias, None);
+    // An HDF5 file that is not NIR.
+    let mut fb = hdf5_pure::FileBuilder::new();
+    fb.create_dataset("x").with_f64_data(&[1.0]);
+    let path = dir.join("plain.nir");
+    std::fs::write(&path, fb.finish().unwrap()).unwrap();
+    let e = nir_error(&path);
+    assert!(e.contains("not a NIR file"), "{e}");
+    std::fs::remove_dir_all(dir).unwrap();
+}
