@@ -87,8 +87,8 @@ use super::{
     Padding, Pool, PoolKind, Reset, Shape, Tensor, MAX_DIM,
 };
 
-/// Float weight that one Loihi weight-mantissa step stands for, inverted: a float weight
-/// `w` is the mantissa `round(w * 256)`. This is the fixed-point convention of NIR's
+/// Loihi weight-mantissa steps per unit of float weight: a float weight `w` is the
+/// mantissa `round(w * 256)`. This is the fixed-point convention of NIR's
 /// reference Lava importer (`paper/nir_to_lava.py`: weights `w * 256`, threshold
 /// `int(v_thr * 131071) >> 9`, i.e. `v_thr * 256`). The `vth` and `bias_mant` that
 /// [`lava_lif`] derives assume that the chip quantises the layer's weights with this scale.
@@ -162,9 +162,16 @@ fn h5(e: hdf5_pure::Error) -> String {
 /// packed into a file of `file_len` bytes.
 fn read_value(ds: &Dataset, file_len: u64) -> Result<Value, String> {
     let shape = ds.shape().map_err(h5)?;
-    let mut n: u64 = 1;
-    for &d in &shape {
-        n = n.saturating_mul(d);
+    // Bounding the product of the non-zero extents bounds every partial product too.
+    let nonzero = shape
+        .iter()
+        .filter(|&&d| d > 0)
+        .fold(1u64, |a, &d| a.saturating_mul(d));
+    let n = if shape.contains(&0) { 0 } else { nonzero };
+    if nonzero > MAX_ELEMENTS {
+        return Err(format!(
+            "dataset claims shape {shape:?}, more than {MAX_ELEMENTS} elements"
+        ));
     }
     let dtype = ds.dtype().map_err(h5)?;
     let size: u64 = match dtype {
@@ -1314,6 +1321,44 @@ mod tests {
             order(2, &[(0, 1), (1, 1)], &["in", "a"]),
             Err(OrderError::Cycle(vec![1]))
         );
+    }
+
+    proptest::proptest! {
+        /// Any DAG reachable from node 0 gets an order in which every edge points forward.
+        #[test]
+        fn topo_order_respects_every_edge(
+            n in 2usize..12,
+            picks in proptest::collection::vec(proptest::bool::ANY, 66),
+            names in proptest::collection::vec("[a-z]{1,3}", 12),
+        ) {
+            let mut edges = Vec::new();
+            let mut k = 0;
+            for j in 1..n {
+                let mut has_pred = false;
+                for i in 0..j {
+                    if picks[k % picks.len()] {
+                        edges.push((i, j));
+                        has_pred = true;
+                    }
+                    k += 1;
+                }
+                if !has_pred {
+                    edges.push((0, j));
+                }
+            }
+            let key: Vec<&str> = names.iter().map(String::as_str).collect();
+            let order = topo_order(n, &edges, 0, &key[..n]).unwrap();
+            let mut pos = vec![usize::MAX; n];
+            for (p, &v) in order.iter().enumerate() {
+                pos[v] = p;
+            }
+            proptest::prop_assert!(pos.iter().all(|&p| p < n));
+            for &(a, b) in &edges {
+                proptest::prop_assert!(pos[a] < pos[b]);
+            }
+            // Deterministic.
+            proptest::prop_assert_eq!(topo_order(n, &edges, 0, &key[..n]).unwrap(), order);
+        }
     }
 
     #[test]
