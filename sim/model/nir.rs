@@ -485,6 +485,13 @@ fn parse_node(n: &RawNode) -> Result<Kind, String> {
                 },
                 _ => Padding::Explicit(n.pair("padding", 0)?),
             };
+            let stride = n.pair("stride", 1)?;
+            if padding == Padding::Same && stride != [1, 1] {
+                return Err(format!(
+                    "`padding` \"same\" with stride {stride:?} is undefined (PyTorch allows it \
+                     only with stride 1)"
+                ));
+            }
             let bias = n.bias(out)?;
             let declared_in = if n.fields.contains_key("input_shape") {
                 Some(n.ints("input_shape", 1)?)
@@ -495,7 +502,7 @@ fn parse_node(n: &RawNode) -> Result<Kind, String> {
                 op: Op::Conv2d(Conv2d {
                     out_channels: out,
                     kernel: [kh, kw],
-                    stride: n.pair("stride", 1)?,
+                    stride,
                     padding,
                     dilation: n.pair("dilation", 1)?,
                     groups: match n.ints("groups", 1)?.as_slice() {
@@ -1564,6 +1571,24 @@ mod tests {
         ))
         .unwrap_err();
         assert!(e.contains("v_reset"), "{e}");
+        let mut same = node(
+            "Conv2d",
+            &[
+                ("weight", vec![1, 1, 3, 3], vec![1.0; 9]),
+                ("stride", vec![2], vec![2.0, 2.0]),
+                ("dilation", vec![], vec![1.0]),
+                ("groups", vec![], vec![1.0]),
+            ],
+        );
+        same.fields.insert(
+            "padding".into(),
+            Value {
+                shape: vec![],
+                data: Data::Str(vec!["same".into()]),
+            },
+        );
+        let e = parse_node(&same).unwrap_err();
+        assert!(e.contains("same") && e.contains("stride"), "{e}");
         let e = parse_node(&node(
             "SumPool2d",
             &[("kernel_size", vec![2], vec![2.5, 2.0])],
