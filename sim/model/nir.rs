@@ -19,8 +19,8 @@
 //!
 //! | NIR node | becomes |
 //! |---|---|
-//! | `Input` (`shape`) | the network input: `[n]` is `(n, 1, 1)`, `[c, h, w]` is itself (leading 1s of a longer shape are dropped) |
-//! | `Output` (`shape`) | nothing; its shape is checked against what feeds it |
+//! | `Input` (`shape`) | the network input: `[n]` is `(n, 1, 1)`, `[c, h, w]` is itself; a leading 1 (batch or time axis) of a rank-2 or rank-4+ shape is dropped |
+//! | `Output` (`shape`) | nothing; its shape is checked against what feeds it ([`Network::outputs`] lists the layers nobody reads, so an `Output` tapping a layer that also feeds others is not among them) |
 //! | `Conv2d` (`weight [out, in/groups, kh, kw]`, `bias`, `stride`, `padding` (numbers, `"same"` or `"valid"`), `dilation`, `groups`, `input_shape`) | [`Op::Conv2d`]; an all-zero bias means no bias |
 //! | `Linear` (`weight [out, in]`) | [`Op::Linear`] without bias |
 //! | `Affine` (`weight`, `bias`) | [`Op::Linear`]; an all-zero bias means no bias |
