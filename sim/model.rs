@@ -11,19 +11,28 @@
 //! This module knows nothing of chips.
 
 use std::fmt;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
 pub mod native;
+pub mod nir;
 pub mod weights;
 
 pub use native::load_toml;
+pub use nir::load_nir;
 
-/// Loads a model file: `.nir` files through the NIR importer (when built), anything else
-/// as the native TOML format.
-pub fn load(path: &std::path::Path) -> Result<Network, ModelError> {
-    load_toml(path)
+/// Loads a model file, choosing the reader by extension: `.nir` (any case) is NIR
+/// ([`load_nir`]), anything else the native TOML format ([`load_toml`]).
+pub fn load(path: &Path) -> Result<Network, ModelError> {
+    let is_nir = path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("nir"));
+    if is_nir {
+        load_nir(path)
+    } else {
+        load_toml(path)
+    }
 }
 
 /// A tensor shape in PyTorch order (channels, height, width). Flat vectors are `(n, 1, 1)`.

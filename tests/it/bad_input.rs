@@ -309,3 +309,23 @@ fn corrupt_npz_is_an_error() {
     assert_eq!(r.code, 2);
     assert!(r.stderr.contains("w.npz"), "{}", r.stderr);
 }
+
+#[test]
+fn bad_nir_files_exit_2() {
+    for f in ["cycle", "dangling", "nan_weight", "unsupported"] {
+        let p = root().join(format!("tests/data/nir/{f}.nir"));
+        if !p.exists() {
+            continue;
+        }
+        let r = neurochip(&["map", "--chip", "speck2f", "--model", p.to_str().unwrap()]);
+        assert_eq!(r.code, 2, "{f}: {}", r.stdout);
+        assert!(r.stderr.contains(&format!("{f}.nir")), "{f}: {}", r.stderr);
+        assert!(!r.stderr.contains("panicked"), "{f}: {}", r.stderr);
+    }
+    let d = tempdir("nir-truncated");
+    let full = std::fs::read(root().join("tests/data/nir/ball.nir")).unwrap();
+    std::fs::write(d.join("cut.nir"), &full[..full.len() / 3]).unwrap();
+    let r = neurochip(&["map", "--chip", "speck2f", "--model", d.join("cut.nir").to_str().unwrap()]);
+    assert_eq!(r.code, 2);
+    assert!(r.stderr.contains("cut.nir"), "{}", r.stderr);
+}
