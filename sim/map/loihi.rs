@@ -35,41 +35,6 @@ fn block_words(l: &Loihi, synapses: u64, bits: u64) -> u64 {
     (synapses * bits + l.block_header_bits).div_ceil(l.synapse_word_bits)
 }
 
-/// Calls `f(input_index)` for every input feeding output neuron `o` of a weight layer.
-fn for_each_input(layer: &Layer, o: usize, mut f: impl FnMut(usize)) {
-    match &layer.op {
-        Op::Conv2d(c) => {
-            let s = layer.out_shape;
-            let i = layer.in_shape;
-            let (co, rem) = (o / (s.h * s.w), o % (s.h * s.w));
-            let (yo, xo) = (rem / s.w, rem % s.w);
-            let cin_g = i.c / c.groups;
-            let g = co / (c.out_channels / c.groups);
-            let k0 = (c.kernel[0] - 1) * c.dilation[0] + 1;
-            let k1 = (c.kernel[1] - 1) * c.dilation[1] + 1;
-            let (pt, _) = c.padding.before_after(0, i.h, k0, c.stride[0]);
-            let (pl, _) = c.padding.before_after(1, i.w, k1, c.stride[1]);
-            for ci in g * cin_g..(g + 1) * cin_g {
-                for ky in 0..c.kernel[0] {
-                    let yi = (yo * c.stride[0] + ky * c.dilation[0]) as isize - pt as isize;
-                    if yi < 0 || yi >= i.h as isize {
-                        continue;
-                    }
-                    for kx in 0..c.kernel[1] {
-                        let xi = (xo * c.stride[1] + kx * c.dilation[1]) as isize - pl as isize;
-                        if xi < 0 || xi >= i.w as isize {
-                            continue;
-                        }
-                        f(ci * i.h * i.w + yi as usize * i.w + xi as usize);
-                    }
-                }
-            }
-        }
-        Op::Linear(_) => (0..layer.in_shape.len()).for_each(f),
-        _ => {}
-    }
-}
-
 /// Needs of every core when the layer's outputs are split into chunks of `s` neurons.
 /// `reach`, if given, counts for each input how many chunks it reaches (output fan-out
 /// of the source neuron).
@@ -97,30 +62,63 @@ pub fn chunk_needs(
         }
         return needs;
     }
-    let mut count = vec![0u32; n_in];
+    let Op::Conv2d(c) = &layer.op else {
+        return needs;
+    };
+    // Every input channel of a group sees the same spatial pattern, so count per
+    // (group, input position) and multiply by the channels of the group: this saves a
+    // factor of in_channels / groups over enumerating each synapse.
+    let (i, o) = (layer.in_shape, layer.out_shape);
+    let plane = i.h * i.w;
+    let cin_g = i.c / c.groups;
+    let cout_g = c.out_channels / c.groups;
+    let k0 = (c.kernel[0] - 1) * c.dilation[0] + 1;
+    let k1 = (c.kernel[1] - 1) * c.dilation[1] + 1;
+    let (pt, _) = c.padding.before_after(0, i.h, k0, c.stride[0]);
+    let (pl, _) = c.padding.before_after(1, i.w, k1, c.stride[1]);
+    let mut count = vec![0u32; c.groups * plane];
     let mut touched: Vec<usize> = Vec::new();
+    let out_plane = o.h * o.w;
     for start in (0..n).step_by(s) {
         let end = (start + s).min(n);
-        for o in start..end {
-            for_each_input(layer, o, |i| {
-                if count[i] == 0 {
-                    touched.push(i);
+        for idx in start..end {
+            let (co, pos) = (idx / out_plane, idx % out_plane);
+            let (yo, xo) = (pos / o.w, pos % o.w);
+            let base = (co / cout_g) * plane;
+            for ky in 0..c.kernel[0] {
+                let yi = (yo * c.stride[0] + ky * c.dilation[0]) as isize - pt as isize;
+                if yi < 0 || yi >= i.h as isize {
+                    continue;
                 }
-                count[i] += 1;
-            });
+                let row = base + yi as usize * i.w;
+                for kx in 0..c.kernel[1] {
+                    let xi = (xo * c.stride[1] + kx * c.dilation[1]) as isize - pl as isize;
+                    if xi < 0 || xi >= i.w as isize {
+                        continue;
+                    }
+                    let at = row + xi as usize;
+                    if count[at] == 0 {
+                        touched.push(at);
+                    }
+                    count[at] += 1;
+                }
+            }
         }
         let mut words = 0;
-        for &i in &touched {
-            words += block_words(l, count[i] as u64, bits);
-            count[i] = 0;
+        for &at in &touched {
+            words += cin_g as u64 * block_words(l, count[at] as u64, bits);
+            count[at] = 0;
             if let Some(r) = reach.as_deref_mut() {
-                r[i] += 1;
+                let (g, p) = (at / plane, at % plane);
+                for ci in g * cin_g..(g + 1) * cin_g {
+                    r[ci * plane + p] += 1;
+                }
             }
         }
         needs.push(CoreNeed {
             neurons: end - start,
             words,
-            axons: touched.len(),
+            axons: touched.len() * cin_g,
         });
         touched.clear();
     }

@@ -325,7 +325,13 @@ fn bad_nir_files_exit_2() {
     let d = tempdir("nir-truncated");
     let full = std::fs::read(root().join("tests/data/nir/ball.nir")).unwrap();
     std::fs::write(d.join("cut.nir"), &full[..full.len() / 3]).unwrap();
-    let r = neurochip(&["map", "--chip", "speck2f", "--model", d.join("cut.nir").to_str().unwrap()]);
+    let r = neurochip(&[
+        "map",
+        "--chip",
+        "speck2f",
+        "--model",
+        d.join("cut.nir").to_str().unwrap(),
+    ]);
     assert_eq!(r.code, 2);
     assert!(r.stderr.contains("cut.nir"), "{}", r.stderr);
 }
