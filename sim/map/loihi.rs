@@ -270,11 +270,13 @@ pub fn map(chip: &ChipSpec, l: &Loihi, net: &Network, groups: &[Group]) -> Place
     // Pass 2: a source core sends one output axon per (neuron, destination core), so
     // split sources further until their fan-out fits. Consumers' splits do not depend on
     // their sources', so one backward pass settles it.
+    let mut reaches: Vec<Vec<u32>> = vec![Vec::new(); groups.len()];
     for gi in (0..groups.len()).rev() {
         let Some(s) = splits[gi] else { continue };
         let n = p.layers[gi].neurons;
-        let reach = reach_of(l, net, groups, &splits, gi, n);
-        match fan_out_split(&reach, s, l.output_axons as u64) {
+        reaches[gi] = reach_of(l, net, groups, &splits, gi, n);
+        let reach = &reaches[gi];
+        match fan_out_split(reach, s, l.output_axons as u64) {
             Some(s2) => splits[gi] = Some(s2),
             None => {
                 let name = groups[gi].name(net);
@@ -297,7 +299,7 @@ pub fn map(chip: &ChipSpec, l: &Loihi, net: &Network, groups: &[Group]) -> Place
         };
         let needs = chunk_needs(l, &net.layers[w], s, None);
         let n = p.layers[gi].neurons;
-        let reach = reach_of(l, net, groups, &splits, gi, n);
+        let reach = &reaches[gi];
         let max_out = (0..n)
             .step_by(s)
             .map(|a| {
