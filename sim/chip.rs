@@ -238,14 +238,18 @@ pub struct Akida {
     pub cnp_strides: Vec<usize>,
     /// CNP weight bit widths.
     pub cnp_weight_bits: Vec<u32>,
-    /// Filter (weight) memory per CNP, bits.
-    pub cnp_weight_memory_bits: u64,
+    /// Weight SRAM of one NP, bytes.
+    pub np_weight_memory_bytes: u64,
+    /// Most filters one CNP takes.
+    pub cnp_max_filters: usize,
+    /// Widest input one CNP processes; wider inputs are split across NPs.
+    pub cnp_max_width: usize,
+    /// Tallest input one CNP processes.
+    pub cnp_max_height: usize,
     /// FNP largest flattened input.
     pub fnp_max_inputs: usize,
     /// FNP weight bit widths.
     pub fnp_weight_bits: Vec<u32>,
-    /// Weight memory of one FNP3, bits.
-    pub fnp3_weight_memory_bits: u64,
     /// Output activation bit widths.
     pub act_bits: Vec<u32>,
     /// Largest activation width an FNP accepts as input.

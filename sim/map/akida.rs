@@ -18,12 +18,12 @@ use crate::model::{Layer, Network, Neuron, Op, Padding, PoolKind};
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Unit {
     Hrc,
-    /// A convolution that needs `min_nps` CNPs at most filling each, holding at most
-    /// `cap` filters per CNP; `splittable` is false when the hardware forbids splitting.
+    /// A convolution of `filters` filters, at most `cap` per CNP, its input split over
+    /// `spatial` NPs per filter block.
     Cnp {
         filters: usize,
         cap: usize,
-        splittable: bool,
+        spatial: usize,
     },
     /// A fully-connected layer on an FNP3 (on-chip weights) or an FNP2.
     Fnp {
@@ -116,7 +116,11 @@ pub fn map(
     for &gi in &chosen.failed {
         let name = groups[gi].name(net);
         let (need, what) = match units[gi] {
-            Unit::Cnp { filters, cap, .. } => (filters.div_ceil(cap.max(1)), "CNP"),
+            Unit::Cnp {
+                filters,
+                cap,
+                spatial,
+            } => (filters.div_ceil(cap.max(1)) * spatial, "CNP"),
             Unit::Fnp { on_chip: true } => (1, "FNP3"),
             Unit::Fnp { on_chip: false } => (1, "FNP2"),
             _ => (0, "NP"),
@@ -410,24 +414,31 @@ fn classify(
                     format!("CNP weights must be {:?} bits", a.cnp_weight_bits),
                 );
             }
-            let per_filter = (k * k * layer.in_shape.c) as u64 * wb as u64;
-            if per_filter > a.cnp_weight_memory_bits {
+            let cin = layer.in_shape.c;
+            let one = cnp_weight_bytes(cin, k, wb, 1);
+            if one > a.np_weight_memory_bytes {
                 push(
                     "cnp_weight_memory",
-                    Some(per_filter as f64),
-                    Some(a.cnp_weight_memory_bits as f64),
+                    Some(one as f64),
+                    Some(a.np_weight_memory_bytes as f64),
                     format!(
-                        "one {k}x{k}x{} filter needs {per_filter} bits; a CNP holds {}",
-                        layer.in_shape.c, a.cnp_weight_memory_bits
+                        "one {k}x{k}x{cin} filter at {wb} bits takes {one} B of NP weight SRAM; an NP has {}",
+                        a.np_weight_memory_bytes
                     ),
                 );
             }
-            let cap = (a.cnp_weight_memory_bits / per_filter.max(1)).max(1) as usize;
-            let splittable = !(s > 1 && has_max_pool);
+            let limit = a.cnp_max_filters.min(c.out_channels).max(1);
+            let cap = (1..=limit)
+                .rev()
+                .find(|&f| cnp_weight_bytes(cin, k, wb, f) <= a.np_weight_memory_bytes)
+                .unwrap_or(1);
+            // Wide or tall inputs are split spatially across NPs as well.
+            let spatial = layer.in_shape.w.div_ceil(a.cnp_max_width)
+                * layer.in_shape.h.div_ceil(a.cnp_max_height);
             Unit::Cnp {
                 filters: c.out_channels,
-                cap: cap.min(c.out_channels),
-                splittable,
+                cap,
+                spatial,
             }
         }
         Op::Linear(l) => {
@@ -468,14 +479,43 @@ fn classify(
                     ),
                 );
             }
-            let bits = (n_in * l.out_features) as u64 * wb as u64;
             let _ = gi;
             Unit::Fnp {
-                on_chip: bits <= a.fnp3_weight_memory_bits,
+                on_chip: fnp3_bytes(n_in, l.out_features, wb) <= a.np_weight_memory_bytes,
             }
         }
         _ => Unit::None,
     }
+}
+
+/// Bits a weight occupies in NP SRAM, as the akida 2.19.3 engine reports it in the
+/// `mem_info` of mapped layers (1 -> 1, 2 -> 2, 4 -> 6).
+fn stored_bits(wb: u32) -> u64 {
+    match wb {
+        4 => 6,
+        b => b as u64,
+    }
+}
+
+/// SRAM bytes a fully-connected layer takes on an FNP3: `units * (n_in * bits / 8 + 16)`
+/// packed 48 bits per 50-bit word (akida `virtual_devices.py`), in 4-byte words. The
+/// formula reproduces the engine's `mem_info` on every layer probed.
+pub fn fnp3_bytes(n_in: usize, units: usize, wb: u32) -> u64 {
+    let raw = units as u64 * ((n_in as u64 * stored_bits(wb)).div_ceil(8) + 16);
+    (50 * raw.div_ceil(4)).div_ceil(48) * 4
+}
+
+/// SRAM bytes `f` filters of a `k x k x cin` convolution take on one CNP: per input
+/// channel, the 50/48-packed filter bytes rounded up to 100-byte units, with at least one
+/// unit (three for 7x7 kernels). Probed from the akida 2.19.3 engine's `mem_info`
+/// (100 B per channel for up to 16 3x3 4-bit filters, 300 B for 64, 600 B for 128) and its
+/// "filter too big" refusals (1x1x512 and 7x7x160 at 4 bits refused; 3x3x448, 5x5x256 and
+/// 7x7x96 accepted); not from published source.
+pub fn cnp_weight_bytes(cin: usize, k: usize, wb: u32, f: usize) -> u64 {
+    let packed = (f * k * k) as u64 * wb as u64 * 50;
+    let per_channel = packed.div_ceil(8 * 48).div_ceil(100) * 100;
+    let min_units = if k == 7 { 300 } else { 100 };
+    cin as u64 * per_channel.max(min_units)
 }
 
 /// Result of packing the groups into hardware sequences.
@@ -500,15 +540,16 @@ fn rank(types: &[NpType], role: NpType) -> Option<(u8, u8)> {
         return None;
     }
     let scarce = types.contains(&NpType::Fnp3) as u8 + 2 * types.contains(&NpType::Fnp2) as u8;
-    Some((scarce, 0))
+    // The vendor engine fills the CNP1-only slots first.
+    Some((scarce, types.len() as u8))
 }
 
 fn take(a: &Akida, free: &mut [bool], role: NpType, n: usize) -> Option<Vec<usize>> {
-    let mut cands: Vec<(u8, usize)> = a
+    let mut cands: Vec<((u8, u8), usize)> = a
         .nps
         .iter()
         .filter(|np| free[np.id])
-        .filter_map(|np| rank(&np.types, role).map(|r| (r.0, np.id)))
+        .filter_map(|np| rank(&np.types, role).map(|r| (r, np.id)))
         .collect();
     if cands.len() < n {
         return None;
@@ -535,14 +576,10 @@ fn allocate(a: &Akida, units: &[Unit], filter_cap: usize) -> Allocation {
             Unit::Cnp {
                 filters,
                 cap,
-                splittable,
+                spatial,
             } => {
-                let per = if splittable {
-                    cap.min(filter_cap).max(1)
-                } else {
-                    cap
-                };
-                (NpType::Cnp1, filters.div_ceil(per))
+                let per = cap.min(filter_cap).max(1);
+                (NpType::Cnp1, filters.div_ceil(per) * spatial)
             }
             Unit::Fnp { on_chip: true } => (NpType::Fnp3, 1),
             Unit::Fnp { on_chip: false } => (NpType::Fnp2, 1),

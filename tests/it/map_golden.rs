@@ -168,3 +168,69 @@ fn chip_path_works_like_a_name() {
     assert_eq!(code, 0);
     assert_eq!(v["chip"], "speck2f");
 }
+
+/// An Akida network: HRC input conv, one CNP conv, then fully-connected layers.
+fn akida_net(cin: usize, k: usize, fc: &[(usize, u32)]) -> String {
+    let mut t = format!(
+        "schema_version = 1\nname = \"probe\"\n[input]\nshape = [1, 16, 16]\n\
+         [[layer]]\nname = \"in\"\nkind = \"conv2d\"\nout_channels = {cin}\nkernel = 3\npadding = \"same\"\n\
+         neuron = {{ kind = \"akida\", act_bits = 4 }}\nquant = {{ weight_bits = 8 }}\n\
+         [[layer]]\nname = \"c\"\nkind = \"conv2d\"\nout_channels = 4\nkernel = {k}\npadding = \"same\"\n\
+         neuron = {{ kind = \"akida\", act_bits = 4 }}\nquant = {{ weight_bits = 4 }}\n"
+    );
+    for (i, (units, bits)) in fc.iter().enumerate() {
+        t += &format!(
+            "[[layer]]\nname = \"fc{i}\"\nkind = \"linear\"\nout_features = {units}\n\
+             neuron = {{ kind = \"akida\", act_bits = 4 }}\nquant = {{ weight_bits = {bits} }}\n"
+        );
+    }
+    t
+}
+
+fn map_text(chip: &str, text: &str, name: &str) -> (i32, Value) {
+    let d = crate::common::tempdir(name);
+    let p = crate::common::write(&d, "m.toml", text);
+    map_json(chip, p.to_str().unwrap(), &["--akida-mode", "minimal"])
+}
+
+/// Outcomes the akida 2.19.3 engine gives for the same layers (probed on its virtual
+/// AKD1000): which filters fit a CNP, and when an FC layer's weights leave the FNP3.
+#[test]
+fn akida_rules_agree_with_the_vendor_engine() {
+    // 3x3 filters over 512 input channels at 4 bits are "too big to fit in a CNP"; 448 fit.
+    // (The HRC takes at most 512 filters of 3x3 over one channel.)
+    let (code, v) = map_text("akd1000", &akida_net(512, 3, &[(10, 4)]), "cnp512");
+    assert_eq!(code, 1);
+    assert!(
+        v["violations"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|x| x["constraint"] == "cnp_weight_memory"),
+        "{v}"
+    );
+    let (code, v) = map_text("akd1000", &akida_net(448, 3, &[(10, 4)]), "cnp448");
+    assert_eq!(code, 0, "{v}");
+    // 1x1 over 512 channels is refused too, per 100-byte unit per channel.
+    let (code, _) = map_text("akd1000", &akida_net(512, 1, &[(10, 4)]), "cnp1x1");
+    assert_eq!(code, 1);
+    // FullyConnected refuses 3-bit weights.
+    let (code, v) = map_text("akd1000", &akida_net(4, 3, &[(10, 3)]), "fc3bit");
+    assert_eq!(code, 1);
+    assert!(v["violations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|x| x["constraint"] == "weight_bits"));
+}
+
+#[test]
+fn akida_fc_weights_leave_fnp3_where_the_vendor_says() {
+    // 16x16x4 = 1024 inputs: 54 units of 4-bit weights stay on an FNP3, 55 go to an FNP2.
+    let (code, v) = map_text("akd1000", &akida_net(4, 3, &[(54, 4)]), "fnp54");
+    assert_eq!(code, 0, "{v}");
+    assert_eq!(v["layers"][2]["np_types"], serde_json::json!(["fnp3"]));
+    let (code, v) = map_text("akd1000", &akida_net(4, 3, &[(55, 4)]), "fnp55");
+    assert_eq!(code, 0, "{v}");
+    assert_eq!(v["layers"][2]["np_types"], serde_json::json!(["fnp2"]));
+}

@@ -480,12 +480,22 @@ fn check_akida(chip: &ChipSpec, net: &Network, p: &Placement) -> Result<(), Stri
                 {
                     return Err(format!("{} must run on CNPs", g.name));
                 }
-                let filters_per_np = c.out_channels.div_ceil(g.cores.len());
-                let bits = (c.kernel[0] * c.kernel[1] * l.in_shape.c) as u64
-                    * l.quant.unwrap().weight_bits as u64;
-                if bits * filters_per_np as u64 > a.cnp_weight_memory_bits {
+                // The NPs share the filters evenly (spatial splits only add NPs), so the
+                // busiest holds at least ceil(filters / NPs) of them.
+                let filters_per_np = c.out_channels.div_ceil(g.cores.len()).max(1);
+                let k = c.kernel[0];
+                let bits_per_channel =
+                    (filters_per_np * k * k) as f64 * l.quant.unwrap().weight_bits as f64 * 50.0
+                        / 48.0;
+                let units = ((bits_per_channel / 8.0 / 100.0).ceil() as u64).max(if k == 7 {
+                    3
+                } else {
+                    1
+                });
+                let bytes = l.in_shape.c as u64 * units * 100;
+                if filters_per_np > a.cnp_max_filters || bytes > a.np_weight_memory_bytes {
                     return Err(format!(
-                        "{}: {filters_per_np} filters of {bits} bits per CNP",
+                        "{}: {filters_per_np} filters in {bytes} B per CNP",
                         g.name
                     ));
                 }
@@ -583,10 +593,10 @@ proptest! {
     }
 
     #[test]
-    fn accepted_akida_placements_satisfy_every_limit(spec in net_spec(), minimal in any::<bool>(), mem in 200u64..20000) {
+    fn accepted_akida_placements_satisfy_every_limit(spec in net_spec(), minimal in any::<bool>(), mem in 100u64..44800) {
         let net = build(&spec, Flavour::Akida);
         let mut chip = shipped(if spec.seed % 2 == 0 { "akd1000" } else { "akd1500" });
-        if let Family::Akida(a) = &mut chip.family { a.cnp_weight_memory_bits = mem; }
+        if let Family::Akida(a) = &mut chip.family { a.np_weight_memory_bytes = mem; }
         let mode = if minimal { AkidaMode::Minimal } else { AkidaMode::AllNps };
         let p = map::map(&chip, &net, &MapOptions { akida_mode: mode });
         if p.ok {
@@ -680,12 +690,13 @@ proptest! {
         };
         let fc_in = net.layers.iter().filter(|l| matches!(l.op, Op::Linear(_))).map(|l| l.in_shape.len()).max().unwrap();
         prop_assert!(set(&|a| a.fnp_max_inputs = fc_in - 1).contains(&"fnp_inputs".to_string()));
-        let filter_bits = net.layers.iter().enumerate().filter(|(i, l)| *i > 0 && matches!(l.op, Op::Conv2d(_))).map(|(_, l)| {
+        // One filter per input channel takes at least one 100-byte unit (three for 7x7).
+        let one_filter = net.layers.iter().enumerate().filter(|(i, l)| *i > 0 && matches!(l.op, Op::Conv2d(_))).map(|(_, l)| {
             let Op::Conv2d(c) = &l.op else { unreachable!() };
-            (c.kernel[0] * c.kernel[1] * l.in_shape.c) as u64 * 4
+            l.in_shape.c as u64 * if c.kernel[0] == 7 { 300 } else { 100 }
         }).max();
-        if let Some(b) = filter_bits {
-            prop_assert!(set(&|a| a.cnp_weight_memory_bits = b - 1).contains(&"cnp_weight_memory".to_string()));
+        if let Some(b) = one_filter {
+            prop_assert!(set(&|a| a.np_weight_memory_bytes = b - 1).contains(&"cnp_weight_memory".to_string()));
         }
         if let Op::Conv2d(c) = &net.layers[0].op {
             let (k, f) = (c.kernel[0], c.out_channels);
