@@ -135,7 +135,7 @@ pub struct SynthArgs {
     #[arg(long, default_value_t = 0)]
     clutter: u32,
     /// Shot-noise rate per pixel in Hz.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 0.1)]
     shot_noise_hz: f64,
     /// Leak-event rate per pixel in Hz.
     #[arg(long, default_value_t = 0.1)]

@@ -252,6 +252,10 @@ fn step_flight(f: &mut Flight, dt_s: f64) {
     }
 }
 
+fn with(b: (usize, usize, usize, usize), i: u64) -> (usize, usize, usize, usize, u64) {
+    (b.0, b.1, b.2, b.3, i)
+}
+
 /// Integer pixel box `[x0, x1) x [y0, y1)` around a disc, clipped to the sensor.
 fn bbox(u: f64, v: f64, r: f64, w: usize, h: usize) -> (usize, usize, usize, usize) {
     let m = r + 2.0;
@@ -272,11 +276,14 @@ fn update_pixel(
     y: usize,
     l1: f32,
     t1: u64,
+    interval: u64,
     refractory: u64,
     out: &mut Vec<Event>,
 ) -> u64 {
     let l0 = px.lprev[idx];
-    let t0 = px.tprev[idx];
+    // Unvisited pixels kept their intensity until an object reached them, which happened
+    // within this region's update interval.
+    let t0 = px.tprev[idx].max(t1.saturating_sub(interval));
     let mut n = 0;
     if l1 != l0 {
         for _ in 0..32 {
@@ -399,16 +406,16 @@ pub fn generate<W1: Write, W2: Write>(
                 step_flight(f, dt_s);
             }
         }
-        let mut regions: Vec<(usize, usize, usize, usize)> = Vec::with_capacity(4);
+        let mut regions: Vec<(usize, usize, usize, usize, u64)> = Vec::with_capacity(4);
         let ball = scene.ball(t1).map(|(_, u, v, r)| (u, v, r));
         for b in [prev_ball, ball].into_iter().flatten() {
-            regions.push(bbox(b.0, b.1, b.2, w, h));
+            regions.push(with(bbox(b.0, b.1, b.2, w, h), dt));
         }
         step += 1;
         if step % CLUTTER_EVERY == 0 {
             let dtc = dt_s * CLUTTER_EVERY as f64;
             for b in scene.blobs.iter_mut() {
-                regions.push(bbox(b.x, b.y, b.r, w, h));
+                regions.push(with(bbox(b.x, b.y, b.r, w, h), dt * CLUTTER_EVERY));
                 b.x += b.vx * dtc;
                 b.y += b.vy * dtc;
                 if b.x < 0.0 || b.x > w as f64 {
@@ -417,25 +424,34 @@ pub fn generate<W1: Write, W2: Write>(
                 if b.y < 0.0 || b.y > h as f64 {
                     b.vy = -b.vy;
                 }
-                regions.push(bbox(b.x, b.y, b.r, w, h));
+                regions.push(with(bbox(b.x, b.y, b.r, w, h), dt * CLUTTER_EVERY));
             }
         }
         prev_ball = ball;
         // Each pixel once per step even where boxes overlap: visit boxes in order and skip
         // pixels an earlier box already covered.
-        for (k, &(x0, x1, y0, y1)) in regions.iter().enumerate() {
+        for (k, &(x0, x1, y0, y1, interval)) in regions.iter().enumerate() {
             for y in y0..y1 {
                 for x in x0..x1 {
                     let seen = regions[..k]
                         .iter()
-                        .any(|&(a0, a1, b0, b1)| x >= a0 && x < a1 && y >= b0 && y < b1);
+                        .any(|&(a0, a1, b0, b1, _)| x >= a0 && x < a1 && y >= b0 && y < b1);
                     if seen {
                         continue;
                     }
                     let l1 = (scene.intensity(x, y, ball) + EPS).ln() as f32;
                     let idx = y * w + x;
-                    stats.signal_events +=
-                        update_pixel(&mut px, idx, x, y, l1, t1, cfg.refractory_us, &mut pending);
+                    stats.signal_events += update_pixel(
+                        &mut px,
+                        idx,
+                        x,
+                        y,
+                        l1,
+                        t1,
+                        interval,
+                        cfg.refractory_us,
+                        &mut pending,
+                    );
                 }
             }
         }
