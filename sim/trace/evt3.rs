@@ -60,17 +60,29 @@ impl Evt3Decoder {
     }
 
     fn time_of(&self, high: u16, low: u16) -> u64 {
-        self.time_base_us + (self.loops << 24) + ((high as u64) << 12) + low as u64
+        // Saturating: the base comes from the header, which nobody vouches for.
+        self.time_base_us
+            .saturating_add(self.loops << 24)
+            .saturating_add(((high as u64) << 12) + low as u64)
     }
 
     #[cold]
-    fn bad_event(&self, ctx: &mut Ctx, off: u64, x: u32, what: &str) -> Result<(), TraceError> {
-        if !self.have_y {
+    #[allow(clippy::too_many_arguments)]
+    fn bad_event(
+        &self,
+        ctx: &mut Ctx,
+        off: u64,
+        x: u32,
+        y: u16,
+        have_y: bool,
+        what: &str,
+    ) -> Result<(), TraceError> {
+        if !have_y {
             return ctx.problem(Problem::CorruptWord, off, || {
                 format!("{what} before any EVT_ADDR_Y")
             });
         }
-        let (w, h, y) = (self.width, self.height, self.y);
+        let (w, h) = (self.width, self.height);
         ctx.problem(Problem::OutOfRange, off, || {
             format!("{what} at x={x} y={y} outside the {w}x{h} sensor")
         })
@@ -87,133 +99,160 @@ impl Evt3Decoder {
     ) -> Result<usize, TraceError> {
         let n = data.len() & !1;
         out.reserve(n / 2);
-        let mut i = 0;
-        while i < n {
-            let w = u16::from_le_bytes([data[i], data[i + 1]]);
-            let off = offset + i as u64;
-            i += 2;
-            let kind = w >> 12;
-            if !self.started {
-                if kind == 0x8 {
-                    self.started = true;
-                    self.time_high = w & 0xfff;
-                    self.t = self.time_of(self.time_high, 0);
-                } else {
-                    ctx.problem(Problem::GarbageAfterHeader, off, || {
-                        format!("EVT 3.0 data must start with EVT_TIME_HIGH, found word {w:#06x}")
-                    })?;
-                }
-                continue;
-            }
-            match kind {
-                0x2 => {
-                    let x = (w & 0x7ff) as u32;
-                    if x < self.width && self.y_ok {
-                        out.push(Event {
-                            t_us: self.t,
-                            x: x as u16,
-                            y: self.y,
-                            p: ((w >> 11) & 1) as u8,
-                        });
-                    } else if self.is_cd {
-                        self.bad_event(ctx, off, x, "EVT_ADDR_X")?;
+        // The state lives in locals for the loop so that it stays in registers.
+        let width = self.width;
+        let mut t = self.t;
+        let mut y = self.y;
+        let mut y_ok = self.y_ok;
+        let mut is_cd = self.is_cd;
+        let mut have_y = self.have_y;
+        let mut base_x = self.base_x;
+        let mut base_p = self.base_p;
+        let words = &data[..n];
+        let result = (|| -> Result<(), TraceError> {
+            for (i, c) in words.chunks_exact(2).enumerate() {
+                let w = u16::from_le_bytes([c[0], c[1]]);
+                let kind = w >> 12;
+                if !self.started {
+                    if kind == 0x8 {
+                        self.started = true;
+                        self.time_high = w & 0xfff;
+                        t = self.time_of(self.time_high, 0);
                     } else {
-                        ctx.stats.other += 1;
-                    }
-                }
-                0x6 => {
-                    let t = self.time_of(self.time_high, w & 0xfff);
-                    if t >= self.t {
-                        self.t = t;
-                    } else {
-                        let prev = self.t;
-                        ctx.problem(Problem::TimeBackwards, off, || {
-                            format!("EVT_TIME_LOW goes back from {prev} us to {t} us")
+                        ctx.problem(Problem::GarbageAfterHeader, offset + 2 * i as u64, || {
+                            format!(
+                                "EVT 3.0 data must start with EVT_TIME_HIGH, found word {w:#06x}"
+                            )
                         })?;
                     }
+                    continue;
                 }
-                0x0 => {
-                    self.y = w & 0x7ff;
-                    self.have_y = true;
-                    self.is_cd = true;
-                    self.y_ok = self.y < self.height;
-                }
-                0x3 => {
-                    self.base_x = (w & 0x7ff) as u32;
-                    self.base_p = ((w >> 11) & 1) as u8;
-                }
-                0x4 | 0x5 => {
-                    let (mut m, step) = if kind == 0x4 {
-                        (w & 0xfff, 12)
-                    } else {
-                        (w & 0xff, 8)
-                    };
-                    if self.is_cd {
-                        let base = self.base_x;
-                        if base + step <= self.width && self.y_ok {
-                            while m != 0 {
-                                let b = m.trailing_zeros();
-                                m &= m - 1;
-                                out.push(Event {
-                                    t_us: self.t,
-                                    x: (base + b) as u16,
-                                    y: self.y,
-                                    p: self.base_p,
-                                });
-                            }
+                match kind {
+                    0x2 => {
+                        let x = (w & 0x7ff) as u32;
+                        if x < width && y_ok {
+                            out.push(Event {
+                                t_us: t,
+                                x: x as u16,
+                                y,
+                                p: ((w >> 11) & 1) as u8,
+                            });
+                        } else if is_cd {
+                            self.bad_event(ctx, offset + 2 * i as u64, x, y, have_y, "EVT_ADDR_X")?;
                         } else {
-                            while m != 0 {
-                                let b = m.trailing_zeros();
-                                m &= m - 1;
-                                let x = base + b;
-                                if x < self.width && self.y_ok {
+                            ctx.stats.other += 1;
+                        }
+                    }
+                    0x6 => {
+                        let nt = self.time_of(self.time_high, w & 0xfff);
+                        if nt >= t {
+                            t = nt;
+                        } else {
+                            let prev = t;
+                            ctx.problem(Problem::TimeBackwards, offset + 2 * i as u64, || {
+                                format!("EVT_TIME_LOW goes back from {prev} us to {nt} us")
+                            })?;
+                        }
+                    }
+                    0x0 => {
+                        y = w & 0x7ff;
+                        have_y = true;
+                        is_cd = true;
+                        y_ok = y < self.height;
+                    }
+                    0x3 => {
+                        base_x = (w & 0x7ff) as u32;
+                        base_p = ((w >> 11) & 1) as u8;
+                    }
+                    0x4 | 0x5 => {
+                        let (mut m, step) = if kind == 0x4 {
+                            (w & 0xfff, 12)
+                        } else {
+                            (w & 0xff, 8)
+                        };
+                        if is_cd {
+                            let base = base_x;
+                            if base.saturating_add(step) <= width && y_ok {
+                                while m != 0 {
+                                    let b = m.trailing_zeros();
+                                    m &= m - 1;
                                     out.push(Event {
-                                        t_us: self.t,
-                                        x: x as u16,
-                                        y: self.y,
-                                        p: self.base_p,
+                                        t_us: t,
+                                        x: (base + b) as u16,
+                                        y,
+                                        p: base_p,
                                     });
-                                } else {
-                                    self.bad_event(ctx, off, x, "VECT")?;
+                                }
+                            } else {
+                                while m != 0 {
+                                    let b = m.trailing_zeros();
+                                    m &= m - 1;
+                                    let x = base.saturating_add(b);
+                                    if x < width && y_ok {
+                                        out.push(Event {
+                                            t_us: t,
+                                            x: x as u16,
+                                            y,
+                                            p: base_p,
+                                        });
+                                    } else {
+                                        self.bad_event(
+                                            ctx,
+                                            offset + 2 * i as u64,
+                                            x,
+                                            y,
+                                            have_y,
+                                            "VECT",
+                                        )?;
+                                    }
                                 }
                             }
+                        } else {
+                            ctx.stats.other += 1;
                         }
-                    } else {
+                        base_x = base_x.saturating_add(step);
+                    }
+                    0x8 => {
+                        let h = w & 0xfff;
+                        if h >= self.time_high {
+                            if h != self.time_high {
+                                self.time_high = h;
+                                t = self.time_of(h, 0);
+                            }
+                        } else if self.time_high - h >= WRAP_THRESHOLD {
+                            self.loops += 1;
+                            self.time_high = h;
+                            t = self.time_of(h, 0);
+                        } else {
+                            let (prev, now) = (self.time_high, h);
+                            ctx.problem(Problem::TimeBackwards, offset + 2 * i as u64, || {
+                                format!("EVT_TIME_HIGH goes back from {prev:#05x} to {now:#05x}")
+                            })?;
+                        }
+                    }
+                    0x1 => {
+                        is_cd = false;
+                        y_ok = false;
                         ctx.stats.other += 1;
                     }
-                    self.base_x += step;
-                }
-                0x8 => {
-                    let h = w & 0xfff;
-                    if h >= self.time_high {
-                        if h != self.time_high {
-                            self.time_high = h;
-                            self.t = self.time_of(h, 0);
-                        }
-                    } else if self.time_high - h >= WRAP_THRESHOLD {
-                        self.loops += 1;
-                        self.time_high = h;
-                        self.t = self.time_of(h, 0);
-                    } else {
-                        let (prev, now) = (self.time_high, h);
-                        ctx.problem(Problem::TimeBackwards, off, || {
-                            format!("EVT_TIME_HIGH goes back from {prev:#05x} to {now:#05x}")
+                    0x7 | 0xA | 0xE | 0xF => ctx.stats.other += 1,
+                    _ => {
+                        ctx.problem(Problem::CorruptWord, offset + 2 * i as u64, || {
+                            format!("word {w:#06x} has undefined EVT 3.0 type {kind:#x}")
                         })?;
                     }
                 }
-                0x1 => {
-                    self.is_cd = false;
-                    self.y_ok = false;
-                    ctx.stats.other += 1;
-                }
-                0x7 | 0xA | 0xE | 0xF => ctx.stats.other += 1,
-                _ => {
-                    ctx.problem(Problem::CorruptWord, off, || {
-                        format!("word {w:#06x} has undefined EVT 3.0 type {kind:#x}")
-                    })?;
-                }
             }
-        }
+            Ok(())
+        })();
+        self.t = t;
+        self.y = y;
+        self.y_ok = y_ok;
+        self.is_cd = is_cd;
+        self.have_y = have_y;
+        self.base_x = base_x;
+        self.base_p = base_p;
+        result?;
         if eof && data.len() > n {
             ctx.problem(Problem::Truncated, offset + n as u64, || {
                 "file ends inside a 16-bit EVT 3.0 word".to_string()

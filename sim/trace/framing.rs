@@ -3,8 +3,9 @@
 //! interest centred on the last estimated ball position and clamped at the sensor edges.
 //!
 //! [`Framer`] is push-based: feed it time-ordered events with [`Framer::push_events`]; it
-//! calls back with every completed frame (empty windows included, so frame `k` always
-//! covers `[t0 + k w, t0 + (k+1) w)`), and the callback may return a new ball position,
+//! calls back with every completed frame (empty windows included, so frame `k` covers
+//! `[t0 + k w, t0 + (k+1) w)`; only across a gap of more than [`MAX_EMPTY_RUN`] windows are
+//! the empty frames skipped), and the callback may return a new ball position,
 //! which centres the ROI of the next window. [`Framer::set_center`] does the same from
 //! outside. [`Tracker`] offers simple position estimators; [`NpyWriter`] stores frames.
 
@@ -13,6 +14,9 @@ use std::io::{self, BufRead, BufReader, BufWriter, Seek, SeekFrom, Write};
 use std::path::Path;
 
 use super::{Event, Geometry};
+
+/// Longest run of empty frames emitted across a gap in the events (100 s of 1 ms frames).
+pub const MAX_EMPTY_RUN: u64 = 100_000;
 
 /// What the framer needs to know.
 #[derive(Debug, Clone)]
@@ -210,8 +214,19 @@ impl Framer {
             if e.t_us < self.frame.t_start_us {
                 continue;
             }
-            while e.t_us >= self.frame.t_start_us + self.cfg.window_us {
+            let w = self.cfg.window_us;
+            if e.t_us >= self.frame.t_start_us + w {
                 self.emit(&mut on_frame);
+                let gap = (e.t_us - self.frame.t_start_us) / w;
+                if gap > MAX_EMPTY_RUN {
+                    // A corrupt timestamp must not make us emit billions of empty frames:
+                    // past this many, jump (indices stay those of the time grid).
+                    self.frame.index += gap;
+                    self.frame.t_start_us += gap * w;
+                }
+                while e.t_us >= self.frame.t_start_us + w {
+                    self.emit(&mut on_frame);
+                }
             }
             if let Some(i) = self.frame.roi.index(e.x, e.y) {
                 self.frame.pixels[i] = 1;

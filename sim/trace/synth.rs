@@ -248,7 +248,7 @@ fn step_flight(f: &mut Flight, dt_s: f64) {
     }
     if f.pos[1] < f.table_y && f.vel[1] < 0.0 {
         f.pos[1] = 2.0 * f.table_y - f.pos[1];
-        f.vel[1] = -RESTITUTION * f.vel[1];
+        f.vel[1] *= -RESTITUTION;
     }
 }
 
@@ -390,7 +390,7 @@ pub fn generate<W1: Write, W2: Write>(
     let mut step = 0u64;
     while t <= cfg.duration_us {
         // Ground truth at whole milliseconds, before moving on.
-        if t % 1000 == 0 {
+        if t.is_multiple_of(1000) {
             match scene.ball(t) {
                 Some((i, u, v, r)) => {
                     let vis = u >= 0.0 && v >= 0.0 && u < w as f64 && v < h as f64;
@@ -412,7 +412,7 @@ pub fn generate<W1: Write, W2: Write>(
             regions.push(with(bbox(b.0, b.1, b.2, w, h), dt));
         }
         step += 1;
-        if step % CLUTTER_EVERY == 0 {
+        if step.is_multiple_of(CLUTTER_EVERY) {
             let dtc = dt_s * CLUTTER_EVERY as f64;
             for b in scene.blobs.iter_mut() {
                 regions.push(with(bbox(b.x, b.y, b.r, w, h), dt * CLUTTER_EVERY));
@@ -478,7 +478,7 @@ pub fn generate<W1: Write, W2: Write>(
             stats.noise_events += 1;
         }
         // Clutter interpolates back up to CLUTTER_EVERY steps: only older events are final.
-        if step % CLUTTER_EVERY == 0 || t1 > cfg.duration_us {
+        if step.is_multiple_of(CLUTTER_EVERY) || t1 > cfg.duration_us {
             let horizon = if t1 > cfg.duration_us {
                 u64::MAX
             } else {

@@ -256,7 +256,10 @@ fn datw(x: u32, y: u32, p: u32) -> u32 {
 
 /// A minimal AEDAT 4.0 file: uncompressed, one polarity stream (id 0) of 64x48.
 /// Returns the bytes and the offset of each packet.
-fn aedat(packets: &[(i32, Vec<(i64, i16, i16, u8)>)]) -> (Vec<u8>, Vec<usize>) {
+/// One AEDAT packet: stream id and `(t, x, y, on)` events.
+type Packet = (i32, Vec<(i64, i16, i16, u8)>);
+
+fn aedat(packets: &[Packet]) -> (Vec<u8>, Vec<usize>) {
     let xml = format!(
         "<dv version=\"2.0\"><node name=\"outInfo\" path=\"/outInfo/\"><node name=\"0\" path=\"/outInfo/0/\">\
          <attr key=\"typeIdentifier\" type=\"string\">EVTS</attr><node name=\"info\" path=\"/outInfo/0/info/\">\
