@@ -88,7 +88,7 @@ impl Default for SynthConfig {
             refractory_us: 500,
             step_us: 100,
             ball_intensity: 0.9,
-            background: 0.25,
+            background: 0.45,
         }
     }
 }
@@ -140,6 +140,13 @@ struct Pixels {
     last_ev: Vec<u64>,
     c_on: Vec<f32>,
     c_off: Vec<f32>,
+    unsettled: Vec<usize>,
+    unsettled_flag: Vec<bool>,
+}
+
+fn pixel_settled(px: &Pixels, idx: usize) -> bool {
+    let d = px.lprev[idx] - px.lref[idx];
+    d < px.c_on[idx] && d > -px.c_off[idx]
 }
 
 fn normal(rng: &mut ChaCha12Rng) -> f64 {
@@ -279,43 +286,52 @@ fn update_pixel(
     interval: u64,
     refractory: u64,
     out: &mut Vec<Event>,
-) -> u64 {
+) -> (u64, bool) {
     let l0 = px.lprev[idx];
     // Unvisited pixels kept their intensity until an object reached them, which happened
     // within this region's update interval.
     let t0 = px.tprev[idx].max(t1.saturating_sub(interval));
     let mut n = 0;
-    if l1 != l0 {
-        for _ in 0..32 {
-            let d = l1 - px.lref[idx];
-            let (c, p) = if d >= px.c_on[idx] {
-                (px.c_on[idx], 1u8)
-            } else if d <= -px.c_off[idx] {
-                (-px.c_off[idx], 0u8)
-            } else {
-                break;
-            };
-            let target = px.lref[idx] + c;
-            let frac = ((target - l0) / (l1 - l0)).clamp(0.0, 1.0) as f64;
-            let te = t0 + ((t1 - t0) as f64 * frac) as u64;
-            if te < px.last_ev[idx].saturating_add(refractory) && px.last_ev[idx] != u64::MAX {
-                // Refractory: the pixel misses this crossing; its reference stays put.
-                break;
-            }
-            px.lref[idx] = target;
-            px.last_ev[idx] = te;
-            out.push(Event {
-                t_us: te,
-                x: x as u16,
-                y: y as u16,
-                p,
-            });
-            n += 1;
+    let mut settled = true;
+    for _ in 0..32 {
+        let d = l1 - px.lref[idx];
+        let (c, p) = if d >= px.c_on[idx] {
+            (px.c_on[idx], 1u8)
+        } else if d <= -px.c_off[idx] {
+            (-px.c_off[idx], 0u8)
+        } else {
+            break;
+        };
+        let target = px.lref[idx] + c;
+        let frac = if l1 != l0 {
+            ((target - l0) / (l1 - l0)).clamp(0.0, 1.0) as f64
+        } else {
+            0.0
+        };
+        let mut te = t0 + ((t1 - t0) as f64 * frac) as u64;
+        let last = px.last_ev[idx];
+        if last != u64::MAX {
+            // Refractory: the crossing fires as soon as the pixel is ready again, which
+            // may be in a later step (the pixel then stays on the unsettled list).
+            te = te.max(last.saturating_add(refractory));
         }
+        if te > t1 {
+            settled = false;
+            break;
+        }
+        px.lref[idx] = target;
+        px.last_ev[idx] = te;
+        out.push(Event {
+            t_us: te,
+            x: x as u16,
+            y: y as u16,
+            p,
+        });
+        n += 1;
     }
     px.lprev[idx] = l1;
     px.tprev[idx] = t1;
-    n
+    (n, settled)
 }
 
 /// Generates the recording: EVT 3.0 to `events`, ground truth CSV
@@ -348,6 +364,8 @@ pub fn generate<W1: Write, W2: Write>(
         last_ev: vec![u64::MAX; n],
         c_on: Vec::with_capacity(n),
         c_off: Vec::with_capacity(n),
+        unsettled: Vec::new(),
+        unsettled_flag: vec![false; n],
     };
     for y in 0..h {
         for x in 0..w {
@@ -441,7 +459,7 @@ pub fn generate<W1: Write, W2: Write>(
                     }
                     let l1 = (scene.intensity(x, y, ball) + EPS).ln() as f32;
                     let idx = y * w + x;
-                    stats.signal_events += update_pixel(
+                    let (k, settled) = update_pixel(
                         &mut px,
                         idx,
                         x,
@@ -452,7 +470,43 @@ pub fn generate<W1: Write, W2: Write>(
                         cfg.refractory_us,
                         &mut pending,
                     );
+                    stats.signal_events += k;
+                    if !settled && !px.unsettled_flag[idx] {
+                        px.unsettled_flag[idx] = true;
+                        px.unsettled.push(idx);
+                    }
                 }
+            }
+        }
+        // Pixels held back by the refractory period fire once ready, even after the object
+        // has left their box (else trailing edges would lose their OFF events).
+        let waiting = std::mem::take(&mut px.unsettled);
+        for idx in waiting {
+            px.unsettled_flag[idx] = false;
+            if px.tprev[idx] == t1 {
+                // Already updated in a region this step.
+                if !px.unsettled_flag[idx] && !pixel_settled(&px, idx) {
+                    px.unsettled_flag[idx] = true;
+                    px.unsettled.push(idx);
+                }
+                continue;
+            }
+            let l = px.lprev[idx];
+            let (k, settled) = update_pixel(
+                &mut px,
+                idx,
+                idx % w,
+                idx / w,
+                l,
+                t1,
+                dt,
+                cfg.refractory_us,
+                &mut pending,
+            );
+            stats.signal_events += k;
+            if !settled {
+                px.unsettled_flag[idx] = true;
+                px.unsettled.push(idx);
             }
         }
         while next_noise < t1 as f64 {
