@@ -98,153 +98,161 @@ impl Evt3Decoder {
         out: &mut Vec<Event>,
     ) -> Result<usize, TraceError> {
         let n = data.len() & !1;
-        out.reserve(n / 2);
+        let words = &data[..n];
+        let mut i = 0usize;
+        // Until the first EVT_TIME_HIGH nothing has a time: that prefix is garbage.
+        while !self.started && i < n {
+            let w = u16::from_le_bytes([words[i], words[i + 1]]);
+            if w >> 12 == 0x8 {
+                self.started = true;
+                self.time_high = w & 0xfff;
+                self.t = self.time_of(self.time_high, 0);
+            } else {
+                ctx.problem(Problem::GarbageAfterHeader, offset + i as u64, || {
+                    format!("EVT 3.0 data must start with EVT_TIME_HIGH, found word {w:#06x}")
+                })?;
+            }
+            i += 2;
+        }
+        out.reserve((n - i) / 2);
         // The state lives in locals for the loop so that it stays in registers.
         let width = self.width;
+        let height = self.height;
         let mut t = self.t;
+        let mut high_base = self.time_of(self.time_high, 0);
         let mut y = self.y;
         let mut y_ok = self.y_ok;
         let mut is_cd = self.is_cd;
         let mut have_y = self.have_y;
         let mut base_x = self.base_x;
         let mut base_p = self.base_p;
-        let words = &data[..n];
-        let result = (|| -> Result<(), TraceError> {
-            for (i, c) in words.chunks_exact(2).enumerate() {
-                let w = u16::from_le_bytes([c[0], c[1]]);
-                let kind = w >> 12;
-                if !self.started {
-                    if kind == 0x8 {
-                        self.started = true;
-                        self.time_high = w & 0xfff;
-                        t = self.time_of(self.time_high, 0);
-                    } else {
-                        ctx.problem(Problem::GarbageAfterHeader, offset + 2 * i as u64, || {
-                            format!(
-                                "EVT 3.0 data must start with EVT_TIME_HIGH, found word {w:#06x}"
-                            )
-                        })?;
-                    }
-                    continue;
+        let mut other = 0u64;
+        let mut err: Option<TraceError> = None;
+        macro_rules! check {
+            ($e:expr) => {
+                if let Err(e) = $e {
+                    err = Some(e);
+                    break;
                 }
-                match kind {
-                    0x2 => {
-                        let x = (w & 0x7ff) as u32;
-                        if x < width && y_ok {
+            };
+        }
+        for (k, c) in words[i..].chunks_exact(2).enumerate() {
+            let w = u16::from_le_bytes([c[0], c[1]]);
+            let kind = w >> 12;
+            let off = || offset + (i + 2 * k) as u64;
+            match kind {
+                0x2 => {
+                    let x = (w & 0x7ff) as u32;
+                    if x < width && y_ok {
+                        out.push(Event {
+                            t_us: t,
+                            x: x as u16,
+                            y,
+                            p: ((w >> 11) & 1) as u8,
+                        });
+                    } else if is_cd {
+                        check!(self.bad_event(ctx, off(), x, y, have_y, "EVT_ADDR_X"));
+                    } else {
+                        other += 1;
+                    }
+                }
+                0x6 => {
+                    let nt = high_base + (w & 0xfff) as u64;
+                    if nt >= t {
+                        t = nt;
+                    } else {
+                        let prev = t;
+                        check!(ctx.problem(Problem::TimeBackwards, off(), || {
+                            format!("EVT_TIME_LOW goes back from {prev} us to {nt} us")
+                        }));
+                    }
+                }
+                0x0 => {
+                    y = w & 0x7ff;
+                    have_y = true;
+                    is_cd = true;
+                    y_ok = y < height;
+                }
+                0x3 => {
+                    base_x = (w & 0x7ff) as u32;
+                    base_p = ((w >> 11) & 1) as u8;
+                }
+                0x4 | 0x5 => {
+                    let (mut m, step) = if kind == 0x4 {
+                        (w & 0xfff, 12)
+                    } else {
+                        (w & 0xff, 8)
+                    };
+                    if !is_cd {
+                        other += 1;
+                    } else if base_x.saturating_add(step) <= width && y_ok {
+                        while m != 0 {
+                            let b = m.trailing_zeros();
+                            m &= m - 1;
                             out.push(Event {
                                 t_us: t,
-                                x: x as u16,
+                                x: (base_x + b) as u16,
                                 y,
-                                p: ((w >> 11) & 1) as u8,
+                                p: base_p,
                             });
-                        } else if is_cd {
-                            self.bad_event(ctx, offset + 2 * i as u64, x, y, have_y, "EVT_ADDR_X")?;
-                        } else {
-                            ctx.stats.other += 1;
                         }
-                    }
-                    0x6 => {
-                        let nt = self.time_of(self.time_high, w & 0xfff);
-                        if nt >= t {
-                            t = nt;
-                        } else {
-                            let prev = t;
-                            ctx.problem(Problem::TimeBackwards, offset + 2 * i as u64, || {
-                                format!("EVT_TIME_LOW goes back from {prev} us to {nt} us")
-                            })?;
-                        }
-                    }
-                    0x0 => {
-                        y = w & 0x7ff;
-                        have_y = true;
-                        is_cd = true;
-                        y_ok = y < self.height;
-                    }
-                    0x3 => {
-                        base_x = (w & 0x7ff) as u32;
-                        base_p = ((w >> 11) & 1) as u8;
-                    }
-                    0x4 | 0x5 => {
-                        let (mut m, step) = if kind == 0x4 {
-                            (w & 0xfff, 12)
-                        } else {
-                            (w & 0xff, 8)
-                        };
-                        if is_cd {
-                            let base = base_x;
-                            if base.saturating_add(step) <= width && y_ok {
-                                while m != 0 {
-                                    let b = m.trailing_zeros();
-                                    m &= m - 1;
-                                    out.push(Event {
-                                        t_us: t,
-                                        x: (base + b) as u16,
-                                        y,
-                                        p: base_p,
-                                    });
-                                }
-                            } else {
-                                while m != 0 {
-                                    let b = m.trailing_zeros();
-                                    m &= m - 1;
-                                    let x = base.saturating_add(b);
-                                    if x < width && y_ok {
-                                        out.push(Event {
-                                            t_us: t,
-                                            x: x as u16,
-                                            y,
-                                            p: base_p,
-                                        });
-                                    } else {
-                                        self.bad_event(
-                                            ctx,
-                                            offset + 2 * i as u64,
-                                            x,
-                                            y,
-                                            have_y,
-                                            "VECT",
-                                        )?;
-                                    }
-                                }
+                    } else {
+                        while m != 0 {
+                            let b = m.trailing_zeros();
+                            m &= m - 1;
+                            let x = base_x.saturating_add(b);
+                            if x < width && y_ok {
+                                out.push(Event {
+                                    t_us: t,
+                                    x: x as u16,
+                                    y,
+                                    p: base_p,
+                                });
+                            } else if let Err(e) = self.bad_event(ctx, off(), x, y, have_y, "VECT")
+                            {
+                                err = Some(e);
+                                break;
                             }
-                        } else {
-                            ctx.stats.other += 1;
                         }
-                        base_x = base_x.saturating_add(step);
-                    }
-                    0x8 => {
-                        let h = w & 0xfff;
-                        if h >= self.time_high {
-                            if h != self.time_high {
-                                self.time_high = h;
-                                t = self.time_of(h, 0);
-                            }
-                        } else if self.time_high - h >= WRAP_THRESHOLD {
-                            self.loops += 1;
-                            self.time_high = h;
-                            t = self.time_of(h, 0);
-                        } else {
-                            let (prev, now) = (self.time_high, h);
-                            ctx.problem(Problem::TimeBackwards, offset + 2 * i as u64, || {
-                                format!("EVT_TIME_HIGH goes back from {prev:#05x} to {now:#05x}")
-                            })?;
+                        if err.is_some() {
+                            break;
                         }
                     }
-                    0x1 => {
-                        is_cd = false;
-                        y_ok = false;
-                        ctx.stats.other += 1;
-                    }
-                    0x7 | 0xA | 0xE | 0xF => ctx.stats.other += 1,
-                    _ => {
-                        ctx.problem(Problem::CorruptWord, offset + 2 * i as u64, || {
-                            format!("word {w:#06x} has undefined EVT 3.0 type {kind:#x}")
-                        })?;
+                    base_x = base_x.saturating_add(step);
+                }
+                0x8 => {
+                    let h = w & 0xfff;
+                    if h > self.time_high {
+                        self.time_high = h;
+                        high_base = self.time_of(h, 0);
+                        t = high_base;
+                    } else if h == self.time_high {
+                    } else if self.time_high - h >= WRAP_THRESHOLD {
+                        self.loops += 1;
+                        self.time_high = h;
+                        high_base = self.time_of(h, 0);
+                        t = high_base;
+                    } else {
+                        let (prev, now) = (self.time_high, h);
+                        check!(ctx.problem(Problem::TimeBackwards, off(), || {
+                            format!("EVT_TIME_HIGH goes back from {prev:#05x} to {now:#05x}")
+                        }));
                     }
                 }
+                0x1 => {
+                    is_cd = false;
+                    y_ok = false;
+                    other += 1;
+                }
+                0x7 | 0xA | 0xE | 0xF => other += 1,
+                _ => {
+                    check!(ctx.problem(Problem::CorruptWord, off(), || {
+                        format!("word {w:#06x} has undefined EVT 3.0 type {kind:#x}")
+                    }));
+                }
             }
-            Ok(())
-        })();
+        }
+        ctx.stats.other += other;
         self.t = t;
         self.y = y;
         self.y_ok = y_ok;
@@ -252,7 +260,9 @@ impl Evt3Decoder {
         self.have_y = have_y;
         self.base_x = base_x;
         self.base_p = base_p;
-        result?;
+        if let Some(e) = err {
+            return Err(e);
+        }
         if eof && data.len() > n {
             ctx.problem(Problem::Truncated, offset + n as u64, || {
                 "file ends inside a 16-bit EVT 3.0 word".to_string()
