@@ -193,3 +193,74 @@ impl<W: Write> CsvWriter<W> {
         Ok(self.out)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::trace::{OpenOptions, Reader};
+
+    fn round_trip(events: &[Event]) -> Vec<Event> {
+        let g = Geometry {
+            width: 100,
+            height: 50,
+        };
+        let mut w = Evt3Writer::new(Vec::new(), g).unwrap();
+        for e in events {
+            w.push(e).unwrap();
+        }
+        let bytes = w.finish().unwrap();
+        let mut r = Reader::from_bytes("mem.raw".as_ref(), bytes, &OpenOptions::default()).unwrap();
+        let mut out = Vec::new();
+        while r.read_batch(&mut out).unwrap() > 0 {}
+        out
+    }
+
+    #[test]
+    fn long_gaps_late_starts_and_vectors_survive_a_round_trip() {
+        let e = |t_us, x, y, p| Event { t_us, x, y, p };
+        let events = vec![
+            e(50_000_000, 1, 2, 1),
+            e(50_000_000, 3, 2, 1),
+            e(50_000_000, 4, 2, 1),
+            e(50_000_000, 14, 2, 1), // vector run of 3, then a single
+            e(50_000_000, 15, 2, 0),
+            e(50_000_001, 99, 49, 0),
+            e(90_000_000, 0, 0, 1), // gap of 40 s: two 24-bit wraps
+            e(300_000_000, 7, 7, 1),
+        ];
+        assert_eq!(round_trip(&events), events);
+        assert!(round_trip(&[]).is_empty());
+    }
+
+    #[test]
+    fn the_writer_refuses_time_going_back_and_coordinates_outside() {
+        let g = Geometry {
+            width: 10,
+            height: 10,
+        };
+        let mut w = Evt3Writer::new(Vec::new(), g).unwrap();
+        w.push(&Event {
+            t_us: 5,
+            x: 1,
+            y: 1,
+            p: 1,
+        })
+        .unwrap();
+        assert!(w
+            .push(&Event {
+                t_us: 4,
+                x: 1,
+                y: 1,
+                p: 1
+            })
+            .is_err());
+        assert!(w
+            .push(&Event {
+                t_us: 6,
+                x: 10,
+                y: 1,
+                p: 1
+            })
+            .is_err());
+    }
+}
