@@ -5,3 +5,4 @@ mod common;
 mod map_golden;
 mod map_props;
 mod nir;
+mod trace;
