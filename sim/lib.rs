@@ -4,4 +4,5 @@
 pub mod chip;
 pub mod config;
 pub mod model;
+pub mod neuron;
 pub mod trace;

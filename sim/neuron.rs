@@ -1,0 +1,538 @@
+//! Each chip's arithmetic, and the network as the chip computes it.
+//!
+//! [`HwNet::build`] folds a [`Network`] into hardware layers (one weight layer plus the
+//! pooling and flatten layers after it, as one core or NP group runs them) and quantises
+//! each the way its chip family does: sinabs `discretize.py` for DynapCNN ([`dynapcnn`]),
+//! Lava's Dense encoding and bit-accurate LIF for Loihi ([`loihi`]), integer layers and the
+//! activation formula for Akida 1.0 ([`akida`]). The event engine and the dense reference
+//! both start from the same [`HwNet`], so they can only differ in how they compute.
+//!
+//! This module knows nothing of timing.
+
+use crate::chip::{ChipSpec, Family};
+use crate::model::{Network, Neuron, Op, PoolKind, Shape};
+
+pub mod akida;
+pub mod dynapcnn;
+pub mod loihi;
+
+/// A network cannot be computed the way its chip would. Fatal for the run.
+#[derive(Debug, thiserror::Error)]
+pub enum NeuronError {
+    /// The layer (or its neuron, weights or position in the graph) is outside what this
+    /// chip family's arithmetic supports.
+    #[error("layer `{layer}`: {reason}")]
+    Unsupported {
+        /// Model layer name.
+        layer: String,
+        /// What is not supported.
+        reason: String,
+    },
+}
+
+fn unsupported(layer: &str, reason: impl Into<String>) -> NeuronError {
+    NeuronError::Unsupported {
+        layer: layer.to_string(),
+        reason: reason.into(),
+    }
+}
+
+/// Which chip family's arithmetic a network is computed with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Arith {
+    /// DynapCNN / Speck: 8-bit weights, 16-bit IF state, sum pooling on spikes.
+    Dynapcnn,
+    /// Akida 1.0: integer potentials, max pooling on potentials, quantised activations.
+    Akida,
+    /// Loihi: Dense with one step of delay, 24-bit fixed-point LIF.
+    Loihi,
+}
+
+/// How a hardware layer's synapses connect its input map to its neurons.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Synapses {
+    /// Shared-kernel convolution.
+    Conv {
+        /// Kernel `[kh, kw]`.
+        kernel: [usize; 2],
+        /// Stride `[sh, sw]`.
+        stride: [usize; 2],
+        /// Zero padding before `[top, left]` (after is implied by the output size).
+        pad: [usize; 2],
+        /// True convolution (kernel flipped in both axes), as Akida's CNPs compute.
+        flip: bool,
+    },
+    /// Fully connected over the flattened input map.
+    Linear {
+        /// Akida's Fortran-order flattening `x + X * (y + Y * c)` instead of PyTorch's C order.
+        fortran: bool,
+    },
+}
+
+/// Pooling on a hardware layer's output path.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct HwPool {
+    /// Window `[kh, kw]`.
+    pub kernel: [usize; 2],
+    /// Stride `[sh, sw]`.
+    pub stride: [usize; 2],
+    /// Padding before `[top, left]`.
+    pub pad: [usize; 2],
+    /// Max of potentials (Akida) rather than sum of spike counts (DynapCNN).
+    pub max: bool,
+}
+
+impl HwPool {
+    /// Windows along one axis that contain input position `i`: `lo..hi`.
+    #[inline]
+    pub fn windows(&self, axis: usize, i: usize, out: usize) -> std::ops::Range<usize> {
+        let (k, s, p) = (self.kernel[axis], self.stride[axis], self.pad[axis]);
+        let ip = i + p;
+        let lo = (ip + 1).saturating_sub(k).div_ceil(s);
+        let hi = (ip / s + 1).min(out);
+        lo.min(hi)..hi
+    }
+}
+
+/// The neuron of a hardware layer, with integer parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum HwNeuron {
+    /// DynapCNN integrate-and-fire.
+    If(dynapcnn::IfParams),
+    /// Loihi bit-accurate LIF.
+    Lif(loihi::LifParams),
+    /// Akida activation.
+    Akida(akida::Activation),
+    /// No neuron: potentials pass on unchanged (Akida's last layer).
+    None,
+}
+
+/// One hardware layer: what one core (or NP group) computes.
+#[derive(Debug, Clone)]
+pub struct HwLayer {
+    /// Name of the weight layer.
+    pub name: String,
+    /// Model layer indices folded into it, the weight layer first.
+    pub layers: Vec<usize>,
+    /// Hardware layers it reads (summed); empty = the network input.
+    pub inputs: Vec<usize>,
+    /// Hardware layers that read it.
+    pub outputs: Vec<usize>,
+    /// The map it reads, before any flattening (events address it in C order).
+    pub in_shape: Shape,
+    /// Its neurons (before pooling).
+    pub out_shape: Shape,
+    /// What its consumers read (after pooling, before flattening).
+    pub post_shape: Shape,
+    /// Connectivity.
+    pub synapses: Synapses,
+    /// Output-path pooling.
+    pub pool: Option<HwPool>,
+    /// Integer weights in PyTorch layout (conv `[f, c, kh, kw]`, linear `[out, in]`).
+    pub weight: Vec<i32>,
+    /// Integer bias per output channel (zeros when the layer has none).
+    pub bias: Vec<i32>,
+    /// Neuron.
+    pub neuron: HwNeuron,
+    /// DynapCNN quantisation scale (1 elsewhere).
+    pub scale: f32,
+}
+
+impl HwLayer {
+    /// Weight column (linear) that input position `idx` (C order over `in_shape`) feeds.
+    #[inline]
+    pub fn column_of(&self, idx: usize) -> usize {
+        match self.synapses {
+            Synapses::Linear { fortran: true } => {
+                let s = self.in_shape;
+                let hw = s.h * s.w;
+                let (c, y, x) = (idx / hw, (idx % hw) / s.w, idx % s.w);
+                akida::fortran_index(c, y, x, s.h, s.w)
+            }
+            _ => idx,
+        }
+    }
+
+    /// Number of neurons.
+    pub fn neurons(&self) -> usize {
+        self.out_shape.len()
+    }
+}
+
+/// A network as its chip computes it: hardware layers in data-flow order.
+#[derive(Debug, Clone)]
+pub struct HwNet {
+    /// Model name.
+    pub name: String,
+    /// Arithmetic family.
+    pub arith: Arith,
+    /// Network input shape.
+    pub input: Shape,
+    /// Hardware layers in topological order.
+    pub layers: Vec<HwLayer>,
+    /// Hardware layers nobody reads: the outputs.
+    pub outputs: Vec<usize>,
+}
+
+/// Groups model layers into hardware layers: each weight layer plus the flatten / pool layers
+/// that follow it in a chain. Returns the groups (model indices, weight layer first).
+pub fn hardware_groups(net: &Network) -> Result<Vec<Vec<usize>>, NeuronError> {
+    let mut group_of: Vec<Option<usize>> = vec![None; net.layers.len()];
+    let mut groups: Vec<Vec<usize>> = Vec::new();
+    for (i, l) in net.layers.iter().enumerate() {
+        match &l.op {
+            Op::Conv2d(_) | Op::Linear(_) => {
+                group_of[i] = Some(groups.len());
+                groups.push(vec![i]);
+            }
+            Op::Flatten | Op::Pool(_) => {
+                let src = match l.inputs.as_slice() {
+                    [s] => *s,
+                    _ => return Err(unsupported(
+                        &l.name,
+                        "a flatten or pooling layer must read exactly one weight layer's output",
+                    )),
+                };
+                let g = group_of[src]
+                    .filter(|&g| groups[g].last() == Some(&src))
+                    .ok_or_else(|| {
+                        unsupported(&l.name, "does not follow a convolution or linear layer")
+                    })?;
+                if net.consumers(src).len() != 1 {
+                    return Err(unsupported(
+                        &l.name,
+                        format!(
+                            "`{}` feeds several layers, so `{}` cannot run on its output path",
+                            net.layers[src].name, l.name
+                        ),
+                    ));
+                }
+                group_of[i] = Some(g);
+                groups[g].push(i);
+            }
+            _ => {
+                return Err(unsupported(
+                    &l.name,
+                    format!("`{}` layers are not supported by the engine", l.kind()),
+                ))
+            }
+        }
+    }
+    Ok(groups)
+}
+
+impl HwNet {
+    /// Folds and quantises `net` for `chip`'s family.
+    pub fn build(chip: &ChipSpec, net: &Network) -> Result<HwNet, NeuronError> {
+        let arith = match chip.family {
+            Family::Dynapcnn(_) => Arith::Dynapcnn,
+            Family::Akida(_) => Arith::Akida,
+            Family::Loihi(_) => Arith::Loihi,
+        };
+        let groups = hardware_groups(net)?;
+        let mut hw_of = vec![usize::MAX; net.layers.len()];
+        for (g, members) in groups.iter().enumerate() {
+            for &m in members {
+                hw_of[m] = g;
+            }
+        }
+        let mut layers: Vec<HwLayer> = Vec::with_capacity(groups.len());
+        for members in &groups {
+            let wl = &net.layers[members[0]];
+            let name = wl.name.clone();
+            let mut inputs: Vec<usize> = wl.inputs.iter().map(|&j| hw_of[j]).collect();
+            inputs.dedup();
+            for (&j, &g) in wl.inputs.iter().zip(&inputs) {
+                if groups[g].last() != Some(&j) {
+                    return Err(unsupported(
+                        &name,
+                        format!(
+                            "reads `{}` from inside another hardware layer",
+                            net.layers[j].name
+                        ),
+                    ));
+                }
+            }
+            let in_shape = match inputs.first() {
+                None => net.input,
+                Some(&g) => {
+                    let s: Shape = layers[g].post_shape;
+                    if inputs.iter().any(|&o| layers[o].post_shape != s) {
+                        return Err(unsupported(&name, "summed inputs have different maps"));
+                    }
+                    s
+                }
+            };
+            if in_shape.len() != wl.in_shape.len() {
+                return Err(unsupported(&name, "input size does not match its sources"));
+            }
+            let out_shape = wl.out_shape;
+            let synapses = match &wl.op {
+                Op::Conv2d(c) => {
+                    if c.groups != 1 || c.dilation != [1, 1] {
+                        return Err(unsupported(
+                            &name,
+                            "grouped or dilated convolutions are not supported",
+                        ));
+                    }
+                    if in_shape != wl.in_shape {
+                        return Err(unsupported(
+                            &name,
+                            "a convolution cannot read a flat vector",
+                        ));
+                    }
+                    let dims = [in_shape.h, in_shape.w];
+                    let pad = [0, 1].map(|a| {
+                        c.padding
+                            .before_after(a, dims[a], c.kernel[a], c.stride[a])
+                            .0
+                    });
+                    Synapses::Conv {
+                        kernel: c.kernel,
+                        stride: c.stride,
+                        pad,
+                        flip: arith == Arith::Akida && !inputs.is_empty(),
+                    }
+                }
+                _ => Synapses::Linear {
+                    fortran: arith == Arith::Akida,
+                },
+            };
+            let mut pool = None;
+            let mut post_shape = out_shape;
+            let mut neuron = &wl.neuron;
+            for &m in &members[1..] {
+                let l = &net.layers[m];
+                if !matches!(l.neuron, Neuron::None) {
+                    if !matches!(neuron, Neuron::None) {
+                        return Err(unsupported(&l.name, "two neurons in one hardware layer"));
+                    }
+                    neuron = &l.neuron;
+                }
+                if let Op::Pool(p) = &l.op {
+                    if pool.is_some() {
+                        return Err(unsupported(&l.name, "two poolings in one hardware layer"));
+                    }
+                    let max = p.kind == PoolKind::Max;
+                    let ok = match arith {
+                        Arith::Dynapcnn => !max,
+                        Arith::Akida => max,
+                        Arith::Loihi => false,
+                    };
+                    if !ok {
+                        return Err(unsupported(
+                            &l.name,
+                            format!("`{}` pooling is not this chip's", l.kind()),
+                        ));
+                    }
+                    let dims = [l.in_shape.h, l.in_shape.w];
+                    let pad = [0, 1].map(|a| {
+                        p.padding
+                            .before_after(a, dims[a], p.kernel[a], p.stride[a])
+                            .0
+                    });
+                    pool = Some(HwPool {
+                        kernel: p.kernel,
+                        stride: p.stride,
+                        pad,
+                        max,
+                    });
+                    post_shape = l.out_shape;
+                }
+            }
+            let f = out_shape.c;
+            let wt = wl
+                .weight
+                .as_ref()
+                .ok_or_else(|| unsupported(&name, "has no weights"))?;
+            let fbias = wl.bias.as_deref();
+            let mut scale = 1.0f32;
+            let round_all = |v: &[f32]| -> Result<Vec<i32>, NeuronError> {
+                v.iter()
+                    .map(|&x| {
+                        let r = x.round_ties_even();
+                        if r.abs() < (1 << 24) as f32 {
+                            Ok(r as i32)
+                        } else {
+                            Err(unsupported(
+                                &name,
+                                format!("value {x} is not a chip integer"),
+                            ))
+                        }
+                    })
+                    .collect()
+            };
+            let (weight, bias, hw_neuron) = match arith {
+                Arith::Dynapcnn => {
+                    let Neuron::If {
+                        threshold,
+                        reset,
+                        min_v,
+                        multi_spike,
+                    } = *neuron
+                    else {
+                        return Err(unsupported(
+                            &name,
+                            format!("DynapCNN cores run IF neurons, not `{}`", neuron.kind()),
+                        ));
+                    };
+                    // sinabs turns AvgPool into SumPool and scales the next layer's weights.
+                    let mut factor = None;
+                    for &g in &inputs {
+                        let k = match &net.layers[groups[g][1..]
+                            .iter()
+                            .copied()
+                            .find(|&m| matches!(net.layers[m].op, Op::Pool(_)))
+                            .unwrap_or(groups[g][0])]
+                        .op
+                        {
+                            Op::Pool(p) if p.kind == PoolKind::Avg => {
+                                1.0 / (p.kernel[0] * p.kernel[1]) as f32
+                            }
+                            _ => 1.0,
+                        };
+                        if factor.is_some_and(|fa| fa != k) {
+                            return Err(unsupported(&name, "summed inputs are pooled differently"));
+                        }
+                        factor = Some(k);
+                    }
+                    let factor = factor.unwrap_or(1.0);
+                    let scaled: Vec<f32> = wt.data.iter().map(|&w| w * factor).collect();
+                    let q =
+                        dynapcnn::quantize(&scaled, fbias, threshold, min_v, reset, multi_spike)
+                            .map_err(|r| unsupported(&name, r))?;
+                    scale = q.scale;
+                    let bias = if q.bias.is_empty() {
+                        vec![0; f]
+                    } else {
+                        q.bias
+                    };
+                    (q.weight, bias, HwNeuron::If(q.params))
+                }
+                Arith::Loihi => {
+                    let Neuron::Lif {
+                        du,
+                        dv,
+                        vth,
+                        bias_mant,
+                        bias_exp,
+                    } = *neuron
+                    else {
+                        return Err(unsupported(
+                            &name,
+                            format!(
+                                "the engine runs Loihi layers as LIF, not `{}`",
+                                neuron.kind()
+                            ),
+                        ));
+                    };
+                    if fbias.is_some_and(|b| b.iter().any(|&x| x != 0.0)) {
+                        return Err(unsupported(
+                            &name,
+                            "Lava's Dense has no bias; use the LIF bias_mant",
+                        ));
+                    }
+                    let bits = wl
+                        .quant
+                        .map(|q| q.weight_bits)
+                        .unwrap_or(chip.quantization.weight_bits);
+                    let exp = wl.quant.map(|q| q.weight_exp).unwrap_or(0);
+                    let mut w = round_all(&wt.data)?;
+                    loihi::encode_weights(&mut w, bits).map_err(|r| unsupported(&name, r))?;
+                    let p = loihi::LifParams::new(du, dv, vth, bias_mant, bias_exp, exp)
+                        .map_err(|r| unsupported(&name, r))?;
+                    (w, vec![0; f], HwNeuron::Lif(p))
+                }
+                Arith::Akida => {
+                    let n = match *neuron {
+                        Neuron::Akida {
+                            act_bits,
+                            act_step,
+                            threshold,
+                        } => HwNeuron::Akida(
+                            akida::Activation::new(act_bits, act_step, threshold)
+                                .map_err(|r| unsupported(&name, r))?,
+                        ),
+                        Neuron::None => HwNeuron::None,
+                        _ => {
+                            return Err(unsupported(
+                                &name,
+                                format!(
+                                    "Akida layers use akida activations, not `{}`",
+                                    neuron.kind()
+                                ),
+                            ))
+                        }
+                    };
+                    let bias = match fbias {
+                        Some(b) => round_all(b)?,
+                        None => vec![0; f],
+                    };
+                    (round_all(&wt.data)?, bias, n)
+                }
+            };
+            if bias.len() != f {
+                return Err(unsupported(
+                    &name,
+                    "bias length differs from the output channels",
+                ));
+            }
+            layers.push(HwLayer {
+                name,
+                layers: members.clone(),
+                inputs,
+                outputs: Vec::new(),
+                in_shape,
+                out_shape,
+                post_shape,
+                synapses,
+                pool,
+                weight,
+                bias,
+                neuron: hw_neuron,
+                scale,
+            });
+        }
+        for g in 0..layers.len() {
+            for j in layers[g].inputs.clone() {
+                layers[j].outputs.push(g);
+            }
+        }
+        let outputs = (0..layers.len())
+            .filter(|&g| layers[g].outputs.is_empty())
+            .collect();
+        Ok(HwNet {
+            name: net.name.clone(),
+            arith,
+            input: net.input,
+            layers,
+            outputs,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pool_windows() {
+        let p = HwPool {
+            kernel: [2, 2],
+            stride: [2, 2],
+            pad: [0, 0],
+            max: false,
+        };
+        assert_eq!(p.windows(0, 5, 6), 2..3);
+        // floor mode: a 13-long axis pools to 6; position 12 falls in no window.
+        assert_eq!(p.windows(0, 12, 6), 6..6);
+        let q = HwPool {
+            kernel: [3, 3],
+            stride: [1, 1],
+            pad: [1, 1],
+            max: true,
+        };
+        assert_eq!(q.windows(0, 0, 4), 0..2);
+        assert_eq!(q.windows(0, 3, 4), 2..4);
+    }
+}

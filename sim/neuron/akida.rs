@@ -1,0 +1,94 @@
+//! Akida 1.0 integer arithmetic as the vendor's software backend computes it: the
+//! activation formula, Fortran-order flattening and the kernel orientation per layer type.
+
+/// Akida's quantised activation of one layer.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Activation {
+    /// Output bits (1, 2 or 4).
+    pub act_bits: u32,
+    /// `S_b = floor(16 * act_step) * 2^(4 - act_bits)`.
+    pub step_b: i64,
+    /// `16 * threshold`.
+    pub thr16: f64,
+}
+
+impl Activation {
+    /// Derives the integer step from `act_step` and checks the widths.
+    pub fn new(act_bits: u32, act_step: f64, threshold: f64) -> Result<Self, String> {
+        if !(1..=4).contains(&act_bits) {
+            return Err(format!("act_bits = {act_bits} outside 1..=4"));
+        }
+        let s = (16.0 * act_step).floor();
+        if !s.is_finite() || s < 1.0 || s > (1u64 << 40) as f64 {
+            return Err(format!(
+                "act_step = {act_step} gives the integer step floor(16 * act_step) = {s}; it must be at least 1"
+            ));
+        }
+        Ok(Activation {
+            act_bits,
+            step_b: (s as i64) << (4 - act_bits),
+            thr16: 16.0 * threshold,
+        })
+    }
+
+    /// Largest output value.
+    pub fn max_out(&self) -> i64 {
+        (1 << self.act_bits) - 1
+    }
+
+    /// `clip(ceil(16 * (p - threshold) / S_b), 0, 2^act_bits - 1)`.
+    #[inline]
+    pub fn apply(&self, p: i64) -> i64 {
+        let q = if self.thr16.fract() == 0.0 {
+            // Integer threshold: exact integer ceiling division.
+            let num = 16 * p - self.thr16 as i64;
+            num.div_euclid(self.step_b) + i64::from(num.rem_euclid(self.step_b) != 0)
+        } else {
+            ((16.0 * p as f64 - self.thr16) / self.step_b as f64).ceil() as i64
+        };
+        q.clamp(0, self.max_out())
+    }
+}
+
+/// Akida's flattening of an `(X, Y, C)` map: `x + X * (y + Y * c)`.
+#[inline]
+pub fn fortran_index(c: usize, y: usize, x: usize, height: usize, width: usize) -> usize {
+    x + width * (y + height * c)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn activation_formula_by_hand() {
+        // act_step 1.0, 4 bits: S = 16, S_b = 16; thr 0: out = ceil(p) clipped to 0..15.
+        let a = Activation::new(4, 1.0, 0.0).unwrap();
+        assert_eq!(a.step_b, 16);
+        assert_eq!(a.apply(3), 3);
+        assert_eq!(a.apply(-2), 0);
+        assert_eq!(a.apply(40), 15);
+        // act_step 2.5, 2 bits: S = 40, S_b = 160; thr 3: out = ceil(16 (p - 3) / 160)
+        let a = Activation::new(2, 2.5, 3.0).unwrap();
+        assert_eq!(a.step_b, 160);
+        assert_eq!(a.apply(3), 0);
+        assert_eq!(a.apply(4), 1); // 16 / 160 -> ceil 1
+        assert_eq!(a.apply(13), 1); // 160 / 160 = 1 exactly
+        assert_eq!(a.apply(14), 2);
+        assert_eq!(a.apply(1000), 3);
+        // Fractional threshold: 16 * (5 - 0.5) / 16 = 4.5 -> 5.
+        let a = Activation::new(4, 1.0, 0.5).unwrap();
+        assert_eq!(a.apply(5), 5);
+        // act_step 0.03 floors to S = 0: rejected.
+        assert!(Activation::new(4, 0.03, 0.0).is_err());
+        // 1 bit: S_b = S * 8.
+        assert_eq!(Activation::new(1, 1.0, 0.0).unwrap().step_b, 128);
+    }
+
+    #[test]
+    fn fortran_order() {
+        // (C, Y, X) = (2, 3, 4): (c=1, y=2, x=3) -> 3 + 4 * (2 + 3 * 1) = 23.
+        assert_eq!(fortran_index(1, 2, 3, 3, 4), 23);
+        assert_eq!(fortran_index(0, 1, 0, 3, 4), 4);
+    }
+}

@@ -1,0 +1,268 @@
+//! DynapCNN / Speck arithmetic: sinabs `discretize.py` quantisation and the integrate-and-fire
+//! neuron, in the chip's one-spike-per-event rule and sinabs's multi-spike time-stepped rule.
+
+use crate::model::Reset;
+
+/// Bits of a weight or bias word.
+pub const WEIGHT_BITS: u32 = 8;
+/// Bits of the membrane state and threshold.
+pub const STATE_BITS: u32 = 16;
+
+const STATE_MAX: i32 = (1 << (STATE_BITS - 1)) - 1;
+const STATE_MIN: i32 = -(1 << (STATE_BITS - 1));
+
+/// sinabs `determine_discretization_scale`: the factor that brings `[min, max]` to the edge
+/// of a signed `bits`-bit range.
+///
+/// Computed in `f32` as torch does, so that rounding agrees with sinabs bit for bit. All-zero
+/// values give an infinite scale (they never limit the layer's scale).
+pub fn discretization_scale(min: f32, max: f32, bits: u32) -> f32 {
+    let max_disc = ((1i64 << (bits - 1)) - 1) as f32;
+    let min_disc = -((1i64 << (bits - 1)) as f32);
+    let ratio = (min_disc / max_disc).abs();
+    if min.abs() <= max.abs() * ratio {
+        (max_disc / max).abs()
+    } else {
+        (min_disc / min).abs()
+    }
+}
+
+fn min_max(v: &[f32]) -> (f32, f32) {
+    v.iter()
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &x| {
+            (lo.min(x), hi.max(x))
+        })
+}
+
+/// Quantised integrate-and-fire parameters of one layer (integers on the chip's scale).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct IfParams {
+    /// Threshold (>= 1).
+    pub threshold: i32,
+    /// Lower bound of the membrane potential.
+    pub min_v: i32,
+    /// Reset rule after a spike.
+    pub reset: Reset,
+    /// sinabs multi-spike (`floor(v / thr)` spikes per step) rather than at most one per step.
+    pub multi_spike: bool,
+}
+
+/// A layer after `discretize.py`: integer weights, biases and neuron parameters.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Quantized {
+    /// The one scale applied to weights, biases and state.
+    pub scale: f32,
+    /// Integer weights, same layout as the input.
+    pub weight: Vec<i32>,
+    /// Integer biases (empty when the layer has none).
+    pub bias: Vec<i32>,
+    /// Integer threshold and minimum potential.
+    pub params: IfParams,
+}
+
+/// Quantises one layer as sinabs `discretize_conv_spike_` does: one scale per layer, the
+/// smallest of the weight (8-bit), bias (8-bit) and `[min_v, threshold]` (16-bit) scales; every
+/// value multiplied by it and rounded half to even.
+///
+/// With `min_v = None` sinabs inserts `-2^15` before scaling (which caps the scale at 1).
+pub fn quantize(
+    weight: &[f32],
+    bias: Option<&[f32]>,
+    threshold: f64,
+    min_v: Option<f64>,
+    reset: Reset,
+    multi_spike: bool,
+) -> Result<Quantized, String> {
+    let (wlo, whi) = min_max(weight);
+    let mut scale = if weight.is_empty() {
+        f32::INFINITY
+    } else {
+        discretization_scale(wlo, whi, WEIGHT_BITS)
+    };
+    if let Some(b) = bias.filter(|b| !b.is_empty()) {
+        let (blo, bhi) = min_max(b);
+        scale = scale.min(discretization_scale(blo, bhi, WEIGHT_BITS));
+    }
+    let thr_low = min_v.map(|m| m as f32).unwrap_or(STATE_MIN as f32);
+    let thr_high = threshold as f32;
+    scale = scale.min(discretization_scale(
+        thr_low.min(thr_high),
+        thr_low.max(thr_high),
+        STATE_BITS,
+    ));
+    if !scale.is_finite() || scale <= 0.0 {
+        return Err(format!("no finite quantisation scale (scale = {scale})"));
+    }
+    let q = |x: f32| (x * scale).round_ties_even();
+    let weight: Vec<i32> = weight.iter().map(|&w| q(w) as i32).collect();
+    let bias: Vec<i32> = bias
+        .map(|b| b.iter().map(|&x| q(x) as i32).collect())
+        .unwrap_or_default();
+    let thr = q(thr_high);
+    if thr < 1.0 {
+        return Err(format!(
+            "threshold {threshold} quantises to {thr} at scale {scale}; it must be at least 1"
+        ));
+    }
+    let params = IfParams {
+        threshold: thr as i32,
+        min_v: (q(thr_low) as i32).clamp(STATE_MIN, STATE_MAX),
+        reset,
+        multi_spike,
+    };
+    Ok(Quantized {
+        scale,
+        weight,
+        bias,
+        params,
+    })
+}
+
+/// Adds `x` to a 16-bit state, saturating.
+///
+/// ASSUMPTION: the chip's overflow behaviour is not published; saturation is the benign
+/// choice and both the engine and the dense reference use this same function.
+#[inline]
+pub fn add_state(v: i32, x: i32) -> i32 {
+    v.saturating_add(x).clamp(STATE_MIN, STATE_MAX)
+}
+
+/// sinabs's time-stepped rule for one neuron and one step: `v += input`;
+/// `n = floor(v / thr)` if `v > 0` (capped at 1 unless multi-spike); reset; `v = max(v, min_v)`.
+/// Returns the number of spikes.
+#[inline]
+pub fn step(v: &mut i32, input: i32, p: &IfParams) -> u32 {
+    let mut x = add_state(*v, input);
+    let mut n = if x > 0 { x / p.threshold } else { 0 };
+    if !p.multi_spike {
+        n = n.min(1);
+    }
+    if n > 0 {
+        x = match p.reset {
+            Reset::Subtract => x - n * p.threshold,
+            Reset::Zero => 0,
+        };
+    }
+    *v = x.max(p.min_v);
+    n as u32
+}
+
+/// The chip's rule for one arriving event at one target neuron: `v += w`; at most one spike
+/// however far above threshold (the surplus stays with subtractive reset); `v = max(v, min_v)`.
+#[inline]
+pub fn event(v: &mut i32, w: i32, p: &IfParams) -> bool {
+    let mut x = add_state(*v, w);
+    let fired = x >= p.threshold;
+    if fired {
+        x = match p.reset {
+            Reset::Subtract => x - p.threshold,
+            Reset::Zero => 0,
+        };
+    }
+    *v = x.max(p.min_v);
+    fired
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn p(thr: i32, min_v: i32, reset: Reset) -> IfParams {
+        IfParams {
+            threshold: thr,
+            min_v,
+            reset,
+            multi_spike: true,
+        }
+    }
+
+    #[test]
+    fn scale_picks_the_binding_side() {
+        // max 0.5 -> 127 / 0.5 = 254; min -1.0 -> 128 / 1 = 128 (negative side binds).
+        assert_eq!(discretization_scale(-1.0, 0.5, 8), 128.0);
+        assert_eq!(discretization_scale(-0.5, 1.0, 8), 127.0);
+        // |min| = 128/127 |max| still counts as the positive side.
+        assert_eq!(discretization_scale(-128.0, 127.0, 8), 1.0);
+    }
+
+    #[test]
+    fn quantize_rounds_half_to_even_at_one_layer_scale() {
+        // weights bind: max 1.0 -> scale 127; threshold 1.0 -> 127, min_v -1 -> -127.
+        let q = quantize(
+            &[1.0, -0.5, 0.25],
+            None,
+            1.0,
+            Some(-1.0),
+            Reset::Subtract,
+            true,
+        )
+        .unwrap();
+        assert_eq!(q.scale, 127.0);
+        // -0.5 * 127 = -63.5 -> -64 (even); 0.25 * 127 = 31.75 -> 32.
+        assert_eq!(q.weight, vec![127, -64, 32]);
+        assert_eq!(q.params.threshold, 127);
+        assert_eq!(q.params.min_v, -127);
+        // Scale 2 exactly: 0.25 * 2 = 0.5 -> 0 and 0.75 * 2 = 1.5 -> 2 (ties to even).
+        let q = quantize(
+            &[0.25, 0.75, 63.5],
+            None,
+            10.0,
+            Some(-10.0),
+            Reset::Zero,
+            true,
+        )
+        .unwrap();
+        assert_eq!(q.scale, 2.0);
+        assert_eq!(q.weight, vec![0, 2, 127]);
+        assert_eq!(q.params.threshold, 20);
+    }
+
+    #[test]
+    fn missing_min_v_caps_the_scale_at_one() {
+        let q = quantize(&[0.01], None, 2.0, None, Reset::Subtract, true).unwrap();
+        assert_eq!(q.scale, 1.0);
+        assert!(quantize(&[0.01], None, 0.2, None, Reset::Subtract, true).is_err());
+    }
+
+    #[test]
+    fn multi_spike_step() {
+        let pr = p(10, -5, Reset::Subtract);
+        let mut v = 3;
+        assert_eq!(step(&mut v, 34, &pr), 3); // 37 -> 3 spikes, 7 left
+        assert_eq!(v, 7);
+        assert_eq!(step(&mut v, -30, &pr), 0); // -23 -> clamped to -5
+        assert_eq!(v, -5);
+        let pz = p(10, -5, Reset::Zero);
+        let mut v = 0;
+        assert_eq!(step(&mut v, 25, &pz), 2);
+        assert_eq!(v, 0);
+        let single = IfParams {
+            multi_spike: false,
+            ..pr
+        };
+        let mut v = 0;
+        assert_eq!(step(&mut v, 25, &single), 1);
+        assert_eq!(v, 15);
+    }
+
+    #[test]
+    fn chip_rule_one_spike_per_event_keeps_surplus() {
+        let pr = p(10, -100, Reset::Subtract);
+        let mut v = 0;
+        assert!(event(&mut v, 25, &pr)); // one spike, 15 kept
+        assert_eq!(v, 15);
+        assert!(event(&mut v, 0, &pr)); // surplus fires on the next event
+        assert_eq!(v, 5);
+        assert!(!event(&mut v, 0, &pr));
+        let pz = p(10, -100, Reset::Zero);
+        let mut v = 0;
+        assert!(event(&mut v, 25, &pz));
+        assert_eq!(v, 0);
+    }
+
+    #[test]
+    fn state_saturates_at_16_bits() {
+        assert_eq!(add_state(32000, 1000), 32767);
+        assert_eq!(add_state(-32000, -1000), -32768);
+    }
+}
