@@ -108,6 +108,21 @@ impl Timing {
             .map(|b| b.1)
             .unwrap_or(0.0)
     }
+
+    /// Barrier time for `tiles` tiles, interpolated linearly between the table's points
+    /// (flat beyond its ends). The Loihi tables give a range ("113-465 ns for 1-32 tiles")
+    /// rather than steps, so a straight line between the points is the honest reading.
+    pub fn barrier_interp_ns(&self, tiles: usize) -> f64 {
+        let t = &self.barrier_ns;
+        match t.iter().position(|(upto, _)| tiles <= *upto) {
+            None => t.last().map(|b| b.1).unwrap_or(0.0),
+            Some(0) => t[0].1,
+            Some(i) => {
+                let ((x0, y0), (x1, y1)) = (t[i - 1], t[i]);
+                y0 + (y1 - y0) * (tiles - x0) as f64 / (x1 - x0) as f64
+            }
+        }
+    }
 }
 
 /// Energy constants (pJ per operation, mW static).

@@ -3,6 +3,9 @@
 
 pub mod chip;
 pub mod config;
+pub mod dense;
+pub mod engine;
 pub mod model;
 pub mod neuron;
+pub mod report;
 pub mod trace;

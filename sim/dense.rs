@@ -1,0 +1,261 @@
+//! The frame-based dense reference: the same hardware network computed layer by layer per
+//! time step with im2col and matrix products on faer.
+//!
+//! Integer-exact: the quantised values are integers held in `f64`, whose sums stay far below
+//! 2^53, so any summation order gives the same result. Tests compare the event engine's
+//! potentials and spike counts with this executor exactly. DynapCNN layers follow sinabs's
+//! multi-spike rule here (the chip's per-event rule depends on event order and has no
+//! frame-based form).
+//!
+//! This module knows nothing of timing.
+
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Mat, Par};
+
+use crate::engine::Frame;
+use crate::neuron::{dynapcnn, loihi, Arith, HwLayer, HwNet, HwNeuron, Synapses};
+
+/// One hardware layer's result over an inference (C order throughout).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LayerTrace {
+    /// Spikes per neuron summed over steps (empty for Akida).
+    pub spikes: Vec<u64>,
+    /// Final membrane potential v (DynapCNN, Loihi) or last potential (Akida), per neuron.
+    pub state: Vec<i64>,
+    /// Final synaptic current u (Loihi; empty elsewhere).
+    pub current: Vec<i64>,
+    /// Output values per post-pool position summed over steps (spike counts, Akida
+    /// activations or potentials).
+    pub output: Vec<i64>,
+}
+
+/// An input frame does not fit the network. Fatal for the run.
+#[derive(Debug, thiserror::Error)]
+#[error("frame is {frame}, the network reads {net}")]
+pub struct DenseError {
+    /// Frame shape.
+    pub frame: crate::model::Shape,
+    /// Network input shape.
+    pub net: crate::model::Shape,
+}
+
+/// The weight matrix `[K, F]` of a layer, rows in im2col (or linear column) order.
+fn weight_matrix(l: &HwLayer) -> Mat<f64> {
+    let f = l.out_shape.c;
+    match l.synapses {
+        Synapses::Conv {
+            kernel: [kh, kw],
+            flip,
+            ..
+        } => {
+            let c = l.in_shape.c;
+            Mat::from_fn(c * kh * kw, f, |r, o| {
+                let (ci, ky, kx) = (r / (kh * kw), (r / kw) % kh, r % kw);
+                let (sy, sx) = if flip {
+                    (kh - 1 - ky, kw - 1 - kx)
+                } else {
+                    (ky, kx)
+                };
+                l.weight[((o * c + ci) * kh + sy) * kw + sx] as f64
+            })
+        }
+        Synapses::Linear { .. } => {
+            let n = l.in_shape.len();
+            Mat::from_fn(n, f, |j, o| l.weight[o * n + j] as f64)
+        }
+    }
+}
+
+/// Synaptic input of every neuron (C order `f * P + p`) for input map `x` (C order).
+fn currents(l: &HwLayer, b: &Mat<f64>, x: &[i64]) -> Vec<i64> {
+    let f = l.out_shape.c;
+    let np = l.out_shape.h * l.out_shape.w;
+    let a = match l.synapses {
+        Synapses::Conv {
+            kernel: [kh, kw],
+            stride: [sh, sw],
+            pad: [ph, pw],
+            ..
+        } => {
+            let (h, w) = (l.in_shape.h, l.in_shape.w);
+            let ow = l.out_shape.w;
+            Mat::from_fn(np, l.in_shape.c * kh * kw, |p, r| {
+                let (ci, ky, kx) = (r / (kh * kw), (r / kw) % kh, r % kw);
+                let (oy, ox) = (p / ow, p % ow);
+                let y = (oy * sh + ky).checked_sub(ph).filter(|&y| y < h);
+                let xx = (ox * sw + kx).checked_sub(pw).filter(|&x| x < w);
+                match (y, xx) {
+                    (Some(y), Some(xx)) => x[(ci * h + y) * w + xx] as f64,
+                    _ => 0.0,
+                }
+            })
+        }
+        Synapses::Linear { .. } => {
+            let mut row = vec![0.0; x.len()];
+            for (i, &v) in x.iter().enumerate() {
+                row[l.column_of(i)] = v as f64;
+            }
+            Mat::from_fn(1, x.len(), |_, j| row[j])
+        }
+    };
+    let mut d = Mat::<f64>::zeros(np, f);
+    matmul(
+        d.as_mut(),
+        Accum::Replace,
+        a.as_ref(),
+        b.as_ref(),
+        1.0,
+        Par::Seq,
+    );
+    let mut out = vec![0i64; f * np];
+    for o in 0..f {
+        for p in 0..np {
+            out[o * np + p] = d[(p, o)] as i64;
+        }
+    }
+    out
+}
+
+/// Runs `frame` for `steps` steps; returns every hardware layer's trace.
+pub fn run(hw: &HwNet, frame: &Frame, steps: usize) -> Result<Vec<LayerTrace>, DenseError> {
+    if frame.shape != hw.input {
+        return Err(DenseError {
+            frame: frame.shape,
+            net: hw.input,
+        });
+    }
+    let input: Vec<i64> = frame
+        .data
+        .iter()
+        .map(|&v| match hw.arith {
+            Arith::Dynapcnn => v as i64,
+            Arith::Loihi => i64::from(v != 0),
+            Arith::Akida => v.min(255) as i64,
+        })
+        .collect();
+    let mats: Vec<Mat<f64>> = hw.layers.iter().map(weight_matrix).collect();
+    let mut traces: Vec<LayerTrace> = hw
+        .layers
+        .iter()
+        .map(|l| {
+            let n = l.neurons();
+            LayerTrace {
+                spikes: if hw.arith == Arith::Akida {
+                    Vec::new()
+                } else {
+                    vec![0; n]
+                },
+                state: vec![0; n],
+                current: if hw.arith == Arith::Loihi {
+                    vec![0; n]
+                } else {
+                    Vec::new()
+                },
+                output: vec![0; l.post_shape.len()],
+            }
+        })
+        .collect();
+    let mut delay: Vec<Vec<i64>> = hw.layers.iter().map(|l| vec![0; l.neurons()]).collect();
+    for _ in 0..steps {
+        let mut posts: Vec<Vec<i64>> = Vec::with_capacity(hw.layers.len());
+        for (li, l) in hw.layers.iter().enumerate() {
+            let x: Vec<i64> = if l.inputs.is_empty() {
+                input.clone()
+            } else {
+                let mut s = vec![0i64; l.in_shape.len()];
+                for &j in &l.inputs {
+                    for (a, b) in s.iter_mut().zip(&posts[j]) {
+                        *a += b;
+                    }
+                }
+                s
+            };
+            let cur = currents(l, &mats[li], &x);
+            let np = l.out_shape.h * l.out_shape.w;
+            let tr = &mut traces[li];
+            let (ph, pw) = (l.post_shape.h, l.post_shape.w);
+            let ow = l.out_shape.w;
+            let mut post = vec![0i64; l.post_shape.len()];
+            match l.neuron {
+                HwNeuron::If(p) => {
+                    for (i, &c) in cur.iter().enumerate() {
+                        let o = i / np;
+                        let mut v = tr.state[i] as i32;
+                        let n = dynapcnn::step(&mut v, c as i32 + l.bias[o], &p);
+                        tr.state[i] = v as i64;
+                        tr.spikes[i] += n as u64;
+                        if n > 0 {
+                            let pos = i % np;
+                            match &l.pool {
+                                None => post[i] += n as i64,
+                                Some(pl) => {
+                                    for py in pl.windows(0, pos / ow, ph) {
+                                        for px in pl.windows(1, pos % ow, pw) {
+                                            post[(o * ph + py) * pw + px] += n as i64;
+                                        }
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+                HwNeuron::Lif(p) => {
+                    for (i, &c) in cur.iter().enumerate() {
+                        let a = std::mem::replace(&mut delay[li][i], c);
+                        let (mut u, mut v) = (tr.current[i] as i32, tr.state[i] as i32);
+                        let fired = loihi::lif_step(
+                            &mut u,
+                            &mut v,
+                            loihi::weight_exp_shift(a, p.weight_exp),
+                            &p,
+                        );
+                        tr.current[i] = u as i64;
+                        tr.state[i] = v as i64;
+                        if fired {
+                            tr.spikes[i] += 1;
+                            post[i] = 1;
+                        }
+                    }
+                }
+                HwNeuron::Akida(_) | HwNeuron::None => {
+                    for (i, &c) in cur.iter().enumerate() {
+                        tr.state[i] = c + l.bias[i / np] as i64;
+                    }
+                    let act = |x: i64| match l.neuron {
+                        HwNeuron::Akida(a) => a.apply(x),
+                        _ => x,
+                    };
+                    for (q, out) in post.iter_mut().enumerate() {
+                        let (o, py, px) = (q / (ph * pw), (q / pw) % ph, q % pw);
+                        let v = match &l.pool {
+                            None => tr.state[o * np + py * ow + px],
+                            Some(pl) => {
+                                let mut best = i64::MIN;
+                                for dy in 0..pl.kernel[0] {
+                                    for dx in 0..pl.kernel[1] {
+                                        let y = (py * pl.stride[0] + dy)
+                                            .checked_sub(pl.pad[0])
+                                            .filter(|&y| y < l.out_shape.h);
+                                        let x = (px * pl.stride[1] + dx)
+                                            .checked_sub(pl.pad[1])
+                                            .filter(|&x| x < ow);
+                                        if let (Some(y), Some(x)) = (y, x) {
+                                            best = best.max(tr.state[o * np + y * ow + x]);
+                                        }
+                                    }
+                                }
+                                best
+                            }
+                        };
+                        *out = act(v);
+                    }
+                }
+            }
+            for (a, b) in tr.output.iter_mut().zip(&post) {
+                *a += b;
+            }
+            posts.push(post);
+        }
+    }
+    Ok(traces)
+}

@@ -1,0 +1,426 @@
+//! The event-driven engine: integer time (ps), a deterministic event queue, cores as
+//! servers with busy-until clocks, and a mesh with XY routing and link contention.
+//!
+//! # Modes (from the chip file's `timing.mode` and the chip family)
+//!
+//! - **Asynchronous, chip rule** (DynapCNN / Speck, [`DynapRule::Chip`]): every input event
+//!   is served by its core on arrival: `message_in + synops x synop` (plus `spike` and
+//!   `message_out` per output spike); each target neuron fires at most once per event and
+//!   keeps the surplus. Output spikes leave when the event's service ends.
+//! - **Asynchronous, sinabs rule** ([`DynapRule::Sinabs`]) and **layer sequential** (Akida):
+//!   a layer integrates all the events of a time step, then fires once (sinabs multi-spike,
+//!   or Akida pooling + activation) when every source layer has fired and every packet sent
+//!   to it has been served. Layers are pipelined by data flow, not by a clock.
+//! - **Time stepped** (Loihi): at each step start every core updates all its neurons (using
+//!   what arrived during the previous step: one step of delay per Dense), spikes travel and
+//!   are integrated; when every core is idle, a barrier of `barrier_interp_ns(tiles)` ends
+//!   the step.
+//!
+//! Input events are injected at the cores of the layers that read the network input, with no
+//! mesh hops (the sensor or host port sits at those cores). Messages to a layer split over
+//! several cores are multicast to each of them; each core integrates only its own neurons.
+//!
+//! Latency is from the first input event to the end of the last work (time stepped: the end
+//! of the last barrier). Counters are integers; [`crate::report`] turns them into energy.
+
+use serde::Serialize;
+
+use crate::chip::{ChipSpec, TimingMode};
+use crate::dense::LayerTrace;
+use crate::model::{Network, Shape};
+use crate::neuron::{hardware_groups, Arith, HwNet, HwNeuron, NeuronError};
+use crate::report::{self, FrameStats, ReportMeta, RunReport};
+
+pub mod core;
+pub mod mesh;
+mod program;
+pub mod queue;
+mod sim;
+
+pub use queue::{Phase, Ps, Queue};
+
+/// Why a run could not happen. All variants are fatal for the run.
+#[derive(Debug, thiserror::Error)]
+pub enum EngineError {
+    /// The network cannot be computed with the chip's arithmetic.
+    #[error(transparent)]
+    Neuron(#[from] NeuronError),
+    /// The layout does not fit the network or the chip.
+    #[error("layout: {0}")]
+    Layout(String),
+    /// An input frame does not fit the network.
+    #[error("input: {0}")]
+    Input(String),
+    /// The chip's timing mode does not go with its family's arithmetic.
+    #[error("chip `{chip}`: {reason}")]
+    Mode {
+        /// Chip name.
+        chip: String,
+        /// What does not fit.
+        reason: String,
+    },
+}
+
+/// One input map: event counts (or pixel values) in C order over `shape`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Frame {
+    /// (C, H, W).
+    pub shape: Shape,
+    /// One value per element. DynapCNN: events at that pixel; Loihi: a spike if non-zero;
+    /// Akida: the uint8 pixel value (clipped at 255).
+    pub data: Vec<u32>,
+}
+
+impl Frame {
+    /// A frame, checking the data length.
+    pub fn new(shape: Shape, data: Vec<u32>) -> Result<Frame, EngineError> {
+        if data.len() != shape.len() {
+            return Err(EngineError::Input(format!(
+                "{} values for a {shape} frame",
+                data.len()
+            )));
+        }
+        Ok(Frame { shape, data })
+    }
+
+    /// A one-channel binary frame of `h x w` pixels (row-major).
+    pub fn from_binary(h: usize, w: usize, pixels: &[bool]) -> Result<Frame, EngineError> {
+        Frame::new(
+            Shape::new(1, h, w),
+            pixels.iter().map(|&b| u32::from(b)).collect(),
+        )
+    }
+
+    /// Number of non-zero elements.
+    pub fn active(&self) -> usize {
+        self.data.iter().filter(|&&v| v != 0).count()
+    }
+}
+
+/// Where one hardware layer runs.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct GroupLayout {
+    /// Model layer indices, the weight layer first (as [`hardware_groups`] folds them).
+    pub layers: Vec<usize>,
+    /// Core ids (DynapCNN cores, Akida NPs, Loihi neuro cores).
+    pub cores: Vec<usize>,
+    /// Loihi: output neuron `i` (C order) lives on `cores[i / neurons_per_core]`. Akida splits
+    /// output channels evenly over `cores`; DynapCNN uses `cores[0]`.
+    pub neurons_per_core: usize,
+}
+
+/// Where every hardware layer runs: the engine's view of a placement.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct Layout {
+    /// One entry per hardware layer, in order.
+    pub groups: Vec<GroupLayout>,
+}
+
+impl Layout {
+    /// One core per hardware layer, cores 0, 1, 2, ...
+    pub fn trivial(net: &Network) -> Result<Layout, EngineError> {
+        let groups = hardware_groups(net)?
+            .into_iter()
+            .enumerate()
+            .map(|(g, layers)| GroupLayout {
+                layers,
+                cores: vec![g],
+                neurons_per_core: usize::MAX,
+            })
+            .collect();
+        Ok(Layout { groups })
+    }
+
+    /// Consecutive cores from 0; a Loihi layer takes as many cores as its neurons need at
+    /// the chip's `neurons_per_core`, every other layer one core.
+    pub fn sequential(chip: &ChipSpec, net: &Network) -> Result<Layout, EngineError> {
+        let npc = match &chip.family {
+            crate::chip::Family::Loihi(l) => l.neurons_per_core.max(1),
+            _ => usize::MAX,
+        };
+        let mut next = 0;
+        let mut groups = Vec::new();
+        for layers in hardware_groups(net)? {
+            let n = net.layers[layers[0]].out_shape.len();
+            let k = if npc == usize::MAX {
+                1
+            } else {
+                n.div_ceil(npc)
+            };
+            groups.push(GroupLayout {
+                layers,
+                cores: (next..next + k).collect(),
+                neurons_per_core: npc,
+            });
+            next += k;
+        }
+        Ok(Layout { groups })
+    }
+}
+
+/// Which IF rule DynapCNN layers follow.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DynapRule {
+    /// The chip: at most one spike per neuron per input event, surplus kept.
+    Chip,
+    /// sinabs's training-time rule: `floor(v / thr)` spikes per time step.
+    Sinabs,
+}
+
+/// Run settings.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RunOptions {
+    /// Time steps per inference (each frame is presented at every step). Akida runs 1.
+    pub steps: usize,
+    /// Recorded in the report (the engine itself draws no random numbers).
+    pub seed: u64,
+    /// DynapCNN IF rule.
+    pub dynapcnn_rule: DynapRule,
+    /// Real time one frame stands for, us: the window of the offered synop rate and, with
+    /// `spread_inputs`, the span the frame's events are spread over.
+    pub frame_us: f64,
+    /// Present a frame's events evenly over `frame_us` (a sensor stream) instead of all at
+    /// once (a burst).
+    pub spread_inputs: bool,
+}
+
+impl Default for RunOptions {
+    fn default() -> Self {
+        RunOptions {
+            steps: 1,
+            seed: 0,
+            dynapcnn_rule: DynapRule::Chip,
+            frame_us: 1000.0,
+            spread_inputs: false,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Mode {
+    Chip,
+    Dataflow,
+    Stepped,
+}
+
+/// Timing constants in ps.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Tm {
+    pub synop: Ps,
+    pub neuron: Ps,
+    pub spike: Ps,
+    pub msg_in: Ps,
+    pub msg_out: Ps,
+    pub barrier: Ps,
+}
+
+fn ps(ns: f64) -> Ps {
+    (ns * 1000.0).round().max(0.0) as Ps
+}
+
+/// What one inference produced: its counts and, on request, per-layer traces.
+#[derive(Debug, Clone)]
+pub struct FrameResult {
+    /// Counters and timing.
+    pub stats: FrameStats,
+    /// Per hardware layer spikes / state (empty unless asked for).
+    pub traces: Vec<LayerTrace>,
+}
+
+/// A network compiled for a chip and a layout, ready to run frames.
+#[derive(Debug, Clone)]
+pub struct Engine {
+    chip: ChipSpec,
+    hw: HwNet,
+    prog: Vec<program::PLayer>,
+    mode: Mode,
+    mode_name: &'static str,
+    steps: usize,
+    opts: RunOptions,
+    tm: Tm,
+    mesh: mesh::MeshModel,
+    cores: Vec<usize>,
+    model_seed: Option<u64>,
+    warnings: Vec<String>,
+}
+
+impl Engine {
+    /// Folds, quantises and lays out `net` for `chip`.
+    pub fn new(
+        chip: &ChipSpec,
+        net: &Network,
+        layout: &Layout,
+        opts: &RunOptions,
+    ) -> Result<Engine, EngineError> {
+        let hw = HwNet::build(chip, net)?;
+        let mode_err = |reason: &str| EngineError::Mode {
+            chip: chip.name.clone(),
+            reason: reason.to_string(),
+        };
+        let (mode, mode_name) = match (chip.timing.mode, hw.arith) {
+            (TimingMode::TimeStepped, Arith::Loihi) => (Mode::Stepped, "time_stepped"),
+            (_, Arith::Loihi) => {
+                return Err(mode_err("Loihi arithmetic needs time_stepped timing"))
+            }
+            (TimingMode::TimeStepped, _) => {
+                return Err(mode_err("time_stepped timing needs Loihi arithmetic"))
+            }
+            (TimingMode::LayerSequential, _) => (Mode::Dataflow, "layer_sequential"),
+            (TimingMode::Asynchronous, Arith::Akida) => (Mode::Dataflow, "asynchronous_layers"),
+            (TimingMode::Asynchronous, Arith::Dynapcnn) => match opts.dynapcnn_rule {
+                DynapRule::Chip => (Mode::Chip, "asynchronous_chip_rule"),
+                DynapRule::Sinabs => (Mode::Dataflow, "asynchronous_sinabs_rule"),
+            },
+        };
+        if layout.groups.len() != hw.layers.len() {
+            return Err(EngineError::Layout(format!(
+                "{} groups for {} hardware layers",
+                layout.groups.len(),
+                hw.layers.len()
+            )));
+        }
+        let ncores = chip.core_count();
+        let mut prog = Vec::with_capacity(hw.layers.len());
+        for (l, g) in hw.layers.iter().zip(&layout.groups) {
+            if g.layers != l.layers {
+                return Err(EngineError::Layout(format!(
+                    "group for `{}` lists layers {:?}, the network folds {:?}",
+                    l.name, g.layers, l.layers
+                )));
+            }
+            if let Some(&c) = g.cores.iter().find(|&&c| c >= ncores) {
+                return Err(EngineError::Layout(format!(
+                    "core {c} of `{}` does not exist ({} has {ncores})",
+                    l.name, chip.name
+                )));
+            }
+            prog.push(program::PLayer::new(l, g, hw.arith)?);
+        }
+        let mut cores: Vec<usize> = prog
+            .iter()
+            .flat_map(|p| p.slots.iter().map(|s| s.core))
+            .collect();
+        cores.sort_unstable();
+        cores.dedup();
+        let mut tiles: Vec<usize> = cores
+            .iter()
+            .map(|&c| c / chip.mesh.cores_per_node.max(1))
+            .collect();
+        tiles.dedup();
+        let t = &chip.timing;
+        let tm = Tm {
+            synop: ps(t.synop_ns),
+            neuron: ps(t.neuron_update_ns),
+            spike: ps(t.spike_ns),
+            msg_in: ps(t.message_in_ns),
+            msg_out: ps(t.message_out_ns),
+            barrier: ps(t.barrier_interp_ns(tiles.len())),
+        };
+        let mut warnings = Vec::new();
+        let mut steps = opts.steps.max(1);
+        if hw.arith == Arith::Akida && steps != 1 {
+            warnings.push(format!(
+                "Akida layers are stateless: {steps} steps requested, 1 run"
+            ));
+            steps = 1;
+        }
+        if mode == Mode::Chip {
+            for l in &hw.layers {
+                if l.bias.iter().any(|&b| b != 0) {
+                    warnings.push(format!(
+                        "layer `{}`: bias not applied in the chip rule (the chip leaks it on a slow clock, not modelled)",
+                        l.name
+                    ));
+                }
+            }
+        }
+        if let Some(l) = hw
+            .layers
+            .iter()
+            .find(|l| matches!(l.neuron, HwNeuron::None) && !l.outputs.is_empty())
+        {
+            warnings.push(format!(
+                "layer `{}` has no activation: raw potentials are sent as event values",
+                l.name
+            ));
+        }
+        let mesh = mesh::MeshModel::new(&chip.mesh, ps(t.hop_ew_ns), ps(t.hop_ns_ns));
+        Ok(Engine {
+            chip: chip.clone(),
+            hw,
+            prog,
+            mode,
+            mode_name,
+            steps,
+            opts: opts.clone(),
+            tm,
+            mesh,
+            cores,
+            model_seed: net.seed,
+            warnings,
+        })
+    }
+
+    /// The network as the chip computes it.
+    pub fn hw(&self) -> &HwNet {
+        &self.hw
+    }
+
+    /// Time steps each inference runs.
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+
+    /// The engine mode's name as reported.
+    pub fn mode_name(&self) -> &'static str {
+        self.mode_name
+    }
+
+    /// Runs one inference (state starts at rest). `traces` also returns every layer's spike
+    /// counts and final state, for comparison with [`crate::dense`].
+    pub fn simulate(&self, frame: &Frame, traces: bool) -> Result<FrameResult, EngineError> {
+        if frame.shape != self.hw.input {
+            return Err(EngineError::Input(format!(
+                "frame is {}, the network reads {}",
+                frame.shape, self.hw.input
+            )));
+        }
+        Ok(sim::Sim::new(self, traces).run(frame))
+    }
+
+    /// Runs every frame as an independent inference (in parallel over frames, reduced in
+    /// input order) and builds the report.
+    pub fn run(&self, inputs: &[Frame]) -> Result<RunReport, EngineError> {
+        use rayon::prelude::*;
+        let frames: Vec<FrameStats> = inputs
+            .par_iter()
+            .map(|f| self.simulate(f, false).map(|r| r.stats))
+            .collect::<Result<_, _>>()?;
+        let meta = ReportMeta {
+            chip: &self.chip,
+            model: &self.hw.name,
+            seed: self.opts.seed,
+            model_seed: self.model_seed,
+            mode: self.mode_name,
+            input_window_s: self.opts.frame_us * 1e-6,
+            check_stall: self.chip.timing.mode == TimingMode::Asynchronous,
+        };
+        let mut rep = report::build(&meta, &frames);
+        for w in self.warnings.iter().rev() {
+            rep.warnings.insert(0, w.clone());
+        }
+        Ok(rep)
+    }
+}
+
+/// Runs `inputs` (independent inferences) of `net` on `chip` laid out by `layout`.
+pub fn run(
+    chip: &ChipSpec,
+    net: &Network,
+    layout: &Layout,
+    inputs: &[Frame],
+    opts: &RunOptions,
+) -> Result<RunReport, EngineError> {
+    Engine::new(chip, net, layout, opts)?.run(inputs)
+}

@@ -1,0 +1,141 @@
+//! The mesh: dimension-order (XY) routing between core coordinates, per-hop latency, and
+//! link contention (each directed link is busy while it carries a packet).
+
+use serde::Serialize;
+
+use super::queue::Ps;
+use crate::chip::Mesh as MeshSpec;
+
+/// Directions of a node's outgoing links.
+const EAST: usize = 0;
+const WEST: usize = 1;
+const NORTH: usize = 2;
+const SOUTH: usize = 3;
+
+/// Integer counters of one directed link.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct LinkCounts {
+    /// Packets carried.
+    pub messages: u64,
+    /// Time spent carrying them, ps.
+    pub busy_ps: u64,
+}
+
+/// What one packet burst cost on its way.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Route {
+    /// When the last packet of the burst reaches the destination.
+    pub arrival: Ps,
+    /// East-west link traversals (packets x hops).
+    pub hops_ew: u64,
+    /// North-south link traversals (packets x hops).
+    pub hops_ns: u64,
+}
+
+/// Link state of one inference.
+#[derive(Debug, Clone)]
+pub struct MeshModel {
+    spec: MeshSpec,
+    hop_ew: Ps,
+    hop_ns: Ps,
+    busy_until: Vec<Ps>,
+    counts: Vec<LinkCounts>,
+}
+
+impl MeshModel {
+    /// Idle links for `spec`, with per-hop times.
+    pub fn new(spec: &MeshSpec, hop_ew: Ps, hop_ns: Ps) -> Self {
+        let n = spec.columns * spec.rows * 4;
+        MeshModel {
+            spec: spec.clone(),
+            hop_ew,
+            hop_ns,
+            busy_until: vec![0; n],
+            counts: vec![LinkCounts::default(); n],
+        }
+    }
+
+    /// Sends `packets` back-to-back packets from core `from` to core `to`, leaving at
+    /// `depart`. X first, then Y; each link forwards the burst store-and-forward and is
+    /// busy for `packets x hop time`, so a later burst on the same link waits.
+    pub fn send(&mut self, from: usize, to: usize, depart: Ps, packets: u64) -> Route {
+        let (mut x, mut y) = self.spec.coords(from);
+        let (tx, ty) = self.spec.coords(to);
+        let mut r = Route {
+            arrival: depart,
+            ..Route::default()
+        };
+        while (x, y) != (tx, ty) {
+            let (dir, hop) = if x != tx {
+                (if tx > x { EAST } else { WEST }, self.hop_ew)
+            } else {
+                (if ty > y { SOUTH } else { NORTH }, self.hop_ns)
+            };
+            let link = (y * self.spec.columns + x) * 4 + dir;
+            let start = r.arrival.max(self.busy_until[link]);
+            let busy = packets * hop;
+            self.busy_until[link] = start + busy;
+            self.counts[link].messages += packets;
+            self.counts[link].busy_ps += busy;
+            r.arrival = start + busy;
+            match dir {
+                EAST => x += 1,
+                WEST => x -= 1,
+                SOUTH => y += 1,
+                _ => y -= 1,
+            }
+            if dir <= WEST {
+                r.hops_ew += packets;
+            } else {
+                r.hops_ns += packets;
+            }
+        }
+        r
+    }
+
+    /// Used links as `(node, direction name, counts)`, in link order.
+    pub fn used_links(&self) -> Vec<(usize, &'static str, LinkCounts)> {
+        const NAMES: [&str; 4] = ["east", "west", "north", "south"];
+        self.counts
+            .iter()
+            .enumerate()
+            .filter(|(_, c)| c.messages > 0)
+            .map(|(i, c)| (i / 4, NAMES[i % 4], *c))
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn mesh() -> MeshModel {
+        let spec = MeshSpec {
+            columns: 4,
+            rows: 4,
+            cores_per_node: 1,
+            routing: "xy".into(),
+        };
+        MeshModel::new(&spec, 10, 30)
+    }
+
+    #[test]
+    fn xy_route_charges_each_hop() {
+        let mut m = mesh();
+        // core 0 at (0,0) to core 6 at (2,1): 2 east hops then 1 south hop.
+        let r = m.send(0, 6, 100, 1);
+        assert_eq!(r.arrival, 100 + 2 * 10 + 30);
+        assert_eq!((r.hops_ew, r.hops_ns), (2, 1));
+        assert_eq!(m.used_links().len(), 3);
+    }
+
+    #[test]
+    fn bursts_contend_for_a_link() {
+        let mut m = mesh();
+        assert_eq!(m.send(0, 1, 0, 3).arrival, 30);
+        // Same link, leaving at 5: waits until 30, then 2 packets x 10.
+        assert_eq!(m.send(0, 1, 5, 2).arrival, 50);
+        // Reverse direction is another link: no wait.
+        assert_eq!(m.send(1, 0, 5, 1).arrival, 15);
+    }
+}

@@ -1,0 +1,218 @@
+//! Hardware layers compiled for the event loop: kernels re-laid out so that the output
+//! channels of one kernel tap are contiguous (one tight loop per reached position), and the
+//! neurons split over the cores of the layout.
+//!
+//! Convolution weights stay one shared kernel per layer; synapse lists are never unrolled.
+
+use super::{EngineError, GroupLayout};
+use crate::neuron::{Arith, HwLayer, Synapses};
+
+/// The neurons one core holds: a contiguous range of C-order indices `f * P + p`.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Slot {
+    pub core: usize,
+    pub lo: usize,
+    pub hi: usize,
+}
+
+#[derive(Debug, Clone)]
+pub(crate) enum Geo {
+    Conv {
+        h: usize,
+        w: usize,
+        kh: usize,
+        kw: usize,
+        sh: usize,
+        sw: usize,
+        ph: usize,
+        pw: usize,
+        oh: usize,
+        ow: usize,
+    },
+    /// Weight column of each C-order input position.
+    Linear { col: Vec<u32> },
+}
+
+#[derive(Debug, Clone)]
+pub(crate) struct PLayer {
+    pub geo: Geo,
+    /// Output channels.
+    pub f: usize,
+    /// Output positions per channel.
+    pub p: usize,
+    /// Conv `[c][ky][kx][f]`, linear `[j][f]`.
+    pub wt: Vec<i32>,
+    pub slots: Vec<Slot>,
+}
+
+impl PLayer {
+    pub fn new(hw: &HwLayer, gl: &GroupLayout, arith: Arith) -> Result<PLayer, EngineError> {
+        let f = hw.out_shape.c;
+        let p = hw.out_shape.h * hw.out_shape.w;
+        let n = f * p;
+        let cin = hw.in_shape.c;
+        let (geo, wt) = match hw.synapses {
+            Synapses::Conv {
+                kernel: [kh, kw],
+                stride: [sh, sw],
+                pad: [ph, pw],
+                flip,
+            } => {
+                let mut wt = vec![0i32; cin * kh * kw * f];
+                for o in 0..f {
+                    for c in 0..cin {
+                        for ky in 0..kh {
+                            for kx in 0..kw {
+                                let (sy, sx) = if flip {
+                                    (kh - 1 - ky, kw - 1 - kx)
+                                } else {
+                                    (ky, kx)
+                                };
+                                wt[((c * kh + ky) * kw + kx) * f + o] =
+                                    hw.weight[((o * cin + c) * kh + sy) * kw + sx];
+                            }
+                        }
+                    }
+                }
+                let geo = Geo::Conv {
+                    h: hw.in_shape.h,
+                    w: hw.in_shape.w,
+                    kh,
+                    kw,
+                    sh,
+                    sw,
+                    ph,
+                    pw,
+                    oh: hw.out_shape.h,
+                    ow: hw.out_shape.w,
+                };
+                (geo, wt)
+            }
+            Synapses::Linear { .. } => {
+                let nin = hw.in_shape.len();
+                let mut wt = vec![0i32; nin * f];
+                for o in 0..f {
+                    for j in 0..nin {
+                        wt[j * f + o] = hw.weight[o * nin + j];
+                    }
+                }
+                let col = (0..nin).map(|i| hw.column_of(i) as u32).collect();
+                (Geo::Linear { col }, wt)
+            }
+        };
+        if gl.cores.is_empty() {
+            return Err(EngineError::Layout(format!(
+                "hardware layer `{}` has no cores",
+                hw.name
+            )));
+        }
+        let mut slots = Vec::new();
+        if arith == Arith::Akida {
+            let per = f.div_ceil(gl.cores.len());
+            for (k, &core) in gl.cores.iter().enumerate() {
+                let (a, b) = (k * per, ((k + 1) * per).min(f));
+                if a < b {
+                    slots.push(Slot {
+                        core,
+                        lo: a * p,
+                        hi: b * p,
+                    });
+                }
+            }
+        } else {
+            let npc = gl.neurons_per_core.max(1);
+            let need = n.div_ceil(npc);
+            if need > gl.cores.len() {
+                return Err(EngineError::Layout(format!(
+                    "hardware layer `{}` has {n} neurons: {need} cores of {npc} needed, {} given",
+                    hw.name,
+                    gl.cores.len()
+                )));
+            }
+            for k in 0..need {
+                slots.push(Slot {
+                    core: gl.cores[k],
+                    lo: k * npc,
+                    hi: ((k + 1) * npc).min(n),
+                });
+            }
+        }
+        Ok(PLayer {
+            geo,
+            f,
+            p,
+            wt,
+            slots,
+        })
+    }
+
+    /// Channels of position `pos` that slot `s` holds.
+    #[inline]
+    pub fn frange(&self, s: &Slot, pos: usize) -> (usize, usize) {
+        if s.lo == 0 && s.hi == self.f * self.p {
+            return (0, self.f);
+        }
+        let up = |b: usize| {
+            if b > pos {
+                (b - pos).div_ceil(self.p).min(self.f)
+            } else {
+                0
+            }
+        };
+        (up(s.lo), up(s.hi))
+    }
+
+    /// Slot holding C-order neuron `i`.
+    #[inline]
+    pub fn slot_of(&self, i: usize) -> usize {
+        if self.slots.len() == 1 {
+            return 0;
+        }
+        self.slots.iter().position(|s| i < s.hi).unwrap_or(0)
+    }
+
+    /// Calls `visit(position, weight row offset)` for every output position that input
+    /// position `idx` (C order over the input map) reaches.
+    #[inline]
+    pub fn for_targets(&self, idx: usize, mut visit: impl FnMut(usize, usize)) {
+        match &self.geo {
+            Geo::Conv {
+                h,
+                w,
+                kh,
+                kw,
+                sh,
+                sw,
+                ph,
+                pw,
+                oh,
+                ow,
+            } => {
+                let hw = h * w;
+                let (c, y, x) = (idx / hw, (idx % hw) / w, idx % w);
+                for ky in 0..*kh {
+                    let t = y + ph;
+                    if t < ky || (t - ky) % sh != 0 {
+                        continue;
+                    }
+                    let oy = (t - ky) / sh;
+                    if oy >= *oh {
+                        continue;
+                    }
+                    for kx in 0..*kw {
+                        let u = x + pw;
+                        if u < kx || (u - kx) % sw != 0 {
+                            continue;
+                        }
+                        let ox = (u - kx) / sw;
+                        if ox >= *ow {
+                            continue;
+                        }
+                        visit(oy * ow + ox, ((c * kh + ky) * kw + kx) * self.f);
+                    }
+                }
+            }
+            Geo::Linear { col } => visit(0, col[idx] as usize * self.f),
+        }
+    }
+}

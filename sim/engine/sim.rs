@@ -1,0 +1,713 @@
+//! One inference: the event loop over the compiled layers.
+
+use super::core::{CoreServer, Counts};
+use super::mesh::MeshModel;
+use super::queue::{Phase, Ps, Queue};
+use super::{Engine, Frame, FrameResult, Mode};
+use crate::dense::LayerTrace;
+use crate::neuron::{dynapcnn, loihi, Arith, HwLayer, HwNeuron};
+use crate::report::{CoreStat, FrameStats, LayerStat, LinkStat};
+
+/// An event value: spike count (DynapCNN), 1 (Loihi), activation or potential (Akida).
+type Msg = (u32, i32);
+
+enum Ev {
+    /// Packets arriving at slot `slot` of layer `layer`.
+    Batch {
+        layer: usize,
+        slot: usize,
+        events: Vec<Msg>,
+    },
+    /// A layer updates its neurons.
+    Fire { layer: usize },
+}
+
+#[derive(Default)]
+struct LayerState {
+    /// Input integrated for the coming update (channel-last `p * F + f`).
+    acc: Vec<i32>,
+    /// Loihi: what arrives during this step, for the next one.
+    acc_next: Vec<i32>,
+    v: Vec<i32>,
+    u: Vec<i32>,
+    /// Akida: last potentials.
+    pot: Vec<i64>,
+    /// Spikes per neuron (channel-last).
+    spikes: Vec<u32>,
+    /// Output values per post-pool position (C order), summed over steps.
+    out_sum: Vec<i64>,
+    /// Scratch for sum pooling.
+    pooled: Vec<i32>,
+    pooled_slot: Vec<u32>,
+    sources_left: usize,
+    pending: usize,
+    fired: bool,
+    slot_counts: Vec<Counts>,
+    slot_busy: Vec<Ps>,
+}
+
+pub(super) struct Sim<'a> {
+    eng: &'a Engine,
+    q: Queue<Ev>,
+    cores: Vec<CoreServer>,
+    mesh: MeshModel,
+    ls: Vec<LayerState>,
+    input_events: u64,
+    traces: bool,
+    /// Scratch: one input event's output spikes `(f, p)`.
+    spk: Vec<(u32, u32)>,
+    out: Vec<(u32, i32, u32)>,
+}
+
+/// Post-pool C-order targets of neuron `(f, pos)`.
+#[inline]
+fn post_targets(hw: &HwLayer, f: usize, pos: usize, mut visit: impl FnMut(usize)) {
+    let ow = hw.out_shape.w;
+    match &hw.pool {
+        None => visit(f * hw.out_shape.h * ow + pos),
+        Some(pl) => {
+            let (y, x) = (pos / ow, pos % ow);
+            let (ph, pw) = (hw.post_shape.h, hw.post_shape.w);
+            for py in pl.windows(0, y, ph) {
+                for px in pl.windows(1, x, pw) {
+                    visit((f * ph + py) * pw + px);
+                }
+            }
+        }
+    }
+}
+
+impl<'a> Sim<'a> {
+    pub fn new(eng: &'a Engine, traces: bool) -> Sim<'a> {
+        let arith = eng.hw.arith;
+        let ls = eng
+            .hw
+            .layers
+            .iter()
+            .zip(&eng.prog)
+            .map(|(hw, p)| {
+                let n = hw.neurons();
+                let z = |on: bool| if on { vec![0; n] } else { Vec::new() };
+                let chip = eng.mode == Mode::Chip;
+                LayerState {
+                    acc: z(!chip),
+                    acc_next: z(eng.mode == Mode::Stepped),
+                    v: z(arith != Arith::Akida),
+                    u: z(arith == Arith::Loihi),
+                    pot: if arith == Arith::Akida {
+                        vec![0; n]
+                    } else {
+                        Vec::new()
+                    },
+                    spikes: if arith != Arith::Akida {
+                        vec![0; n]
+                    } else {
+                        Vec::new()
+                    },
+                    out_sum: vec![0; hw.post_shape.len()],
+                    pooled: if hw.pool.is_some() && arith == Arith::Dynapcnn && !chip {
+                        vec![0; hw.post_shape.len()]
+                    } else {
+                        Vec::new()
+                    },
+                    pooled_slot: if hw.pool.is_some() && arith == Arith::Dynapcnn && !chip {
+                        vec![0; hw.post_shape.len()]
+                    } else {
+                        Vec::new()
+                    },
+                    slot_counts: vec![Counts::default(); p.slots.len()],
+                    slot_busy: vec![0; p.slots.len()],
+                    ..LayerState::default()
+                }
+            })
+            .collect();
+        Sim {
+            eng,
+            q: Queue::new(),
+            cores: vec![CoreServer::default(); eng.chip.core_count()],
+            mesh: eng.mesh.clone(),
+            ls,
+            input_events: 0,
+            traces,
+            spk: Vec::new(),
+            out: Vec::new(),
+        }
+    }
+
+    fn counts_as_events(&self) -> bool {
+        self.eng.hw.arith == Arith::Dynapcnn
+    }
+
+    /// Messages a batch stands for.
+    fn packets(&self, events: &[Msg]) -> u64 {
+        if self.counts_as_events() {
+            events.iter().map(|e| e.1.max(0) as u64).sum()
+        } else {
+            events.len() as u64
+        }
+    }
+
+    pub fn run(mut self, frame: &Frame) -> FrameResult {
+        let arith = self.eng.hw.arith;
+        let input: Vec<Msg> = frame
+            .data
+            .iter()
+            .enumerate()
+            .filter(|(_, &v)| v != 0)
+            .map(|(i, &v)| {
+                let val = match arith {
+                    Arith::Dynapcnn => v.min(i32::MAX as u32) as i32,
+                    Arith::Loihi => 1,
+                    Arith::Akida => v.min(255) as i32,
+                };
+                (i as u32, val)
+            })
+            .collect();
+        let mut now: Ps = 0;
+        let mut barriers = 0;
+        for _ in 0..self.eng.steps {
+            let start = now;
+            match self.eng.mode {
+                Mode::Stepped => {
+                    for (l, st) in self.ls.iter_mut().enumerate() {
+                        std::mem::swap(&mut st.acc, &mut st.acc_next);
+                        self.q.push(start, Phase::Update, Ev::Fire { layer: l });
+                    }
+                }
+                Mode::Dataflow => {
+                    for (st, hw) in self.ls.iter_mut().zip(&self.eng.hw.layers) {
+                        st.sources_left = hw.inputs.len().max(1);
+                        st.pending = 0;
+                        st.fired = false;
+                    }
+                }
+                Mode::Chip => {}
+            }
+            self.inject(start, &input);
+            self.drain();
+            let end = self
+                .eng
+                .cores
+                .iter()
+                .map(|&c| self.cores[c].busy_until)
+                .max()
+                .unwrap_or(start)
+                .max(start);
+            if self.eng.mode == Mode::Stepped {
+                for &c in &self.eng.cores {
+                    let k = &mut self.cores[c];
+                    k.barrier_wait_ps += end - k.busy_until.max(start);
+                    k.counts.barrier_waits += 1;
+                }
+                barriers += 1;
+                now = end + self.eng.tm.barrier;
+            } else {
+                now = end;
+            }
+        }
+        self.finish(now, barriers)
+    }
+
+    fn inject(&mut self, start: Ps, input: &[Msg]) {
+        let eng = self.eng;
+        let total = self.packets(input);
+        self.input_events += total;
+        let spacing = if eng.opts.spread_inputs && total > 0 {
+            (eng.opts.frame_us * 1e6) as Ps / total
+        } else {
+            0
+        };
+        for (l, hw) in eng.hw.layers.iter().enumerate() {
+            if !hw.inputs.is_empty() {
+                continue;
+            }
+            for s in 0..eng.prog[l].slots.len() {
+                if spacing > 0 {
+                    // One packet per event: a pixel's count becomes that many events.
+                    let unit = self.counts_as_events();
+                    let mut t = start;
+                    for &(idx, val) in input {
+                        let (n, v) = if unit { (val.max(0), 1) } else { (1, val) };
+                        for _ in 0..n {
+                            self.q.push(
+                                t,
+                                Phase::Deliver,
+                                Ev::Batch {
+                                    layer: l,
+                                    slot: s,
+                                    events: vec![(idx, v)],
+                                },
+                            );
+                            self.ls[l].pending += 1;
+                            t += spacing;
+                        }
+                    }
+                } else if !input.is_empty() {
+                    self.q.push(
+                        start,
+                        Phase::Deliver,
+                        Ev::Batch {
+                            layer: l,
+                            slot: s,
+                            events: input.to_vec(),
+                        },
+                    );
+                    self.ls[l].pending += 1;
+                }
+            }
+            if eng.mode == Mode::Dataflow {
+                self.ls[l].sources_left -= 1;
+                self.check_ready(l, start);
+            }
+        }
+    }
+
+    fn drain(&mut self) {
+        while let Some((t, _, ev)) = self.q.pop() {
+            match ev {
+                Ev::Batch {
+                    layer,
+                    slot,
+                    events,
+                } => {
+                    if self.eng.mode == Mode::Chip {
+                        self.serve_chip(t, layer, slot, &events);
+                    } else {
+                        self.serve_acc(t, layer, slot, &events);
+                    }
+                }
+                Ev::Fire { layer } => self.fire(t, layer),
+            }
+        }
+    }
+
+    fn check_ready(&mut self, l: usize, now: Ps) {
+        let st = &self.ls[l];
+        if self.eng.mode != Mode::Dataflow || st.fired || st.sources_left > 0 || st.pending > 0 {
+            return;
+        }
+        let t = self.eng.prog[l]
+            .slots
+            .iter()
+            .map(|s| self.cores[s.core].busy_until)
+            .max()
+            .unwrap_or(now)
+            .max(now);
+        self.ls[l].fired = true;
+        self.q.push(t, Phase::Update, Ev::Fire { layer: l });
+    }
+
+    /// Integrates a batch into the layer's accumulator (all modes but the chip rule).
+    fn serve_acc(&mut self, t: Ps, l: usize, s: usize, events: &[Msg]) {
+        let eng = self.eng;
+        let p = &eng.prog[l];
+        let slot = p.slots[s];
+        let st = &mut self.ls[l];
+        let acc = if eng.mode == Mode::Stepped {
+            &mut st.acc_next
+        } else {
+            &mut st.acc
+        };
+        let f = p.f;
+        let counts = eng.hw.arith == Arith::Dynapcnn;
+        let mut syn = 0u64;
+        for &(idx, val) in events {
+            let mut reach = 0usize;
+            p.for_targets(idx as usize, |pos, wb| {
+                let (f0, f1) = p.frange(&slot, pos);
+                let row = &mut acc[pos * f + f0..pos * f + f1];
+                let w = &p.wt[wb + f0..wb + f1];
+                if val == 1 {
+                    for (a, &x) in row.iter_mut().zip(w) {
+                        *a += x;
+                    }
+                } else {
+                    for (a, &x) in row.iter_mut().zip(w) {
+                        *a += x * val;
+                    }
+                }
+                reach += f1 - f0;
+            });
+            syn += reach as u64 * if counts { val.max(0) as u64 } else { 1 };
+        }
+        let packets = self.packets(events);
+        let service = packets * eng.tm.msg_in + syn * eng.tm.synop;
+        let c = &mut self.cores[slot.core];
+        let begin = c.serve(t, service);
+        let _ = begin;
+        let sc = &mut self.ls[l].slot_counts[s];
+        sc.synops += syn;
+        sc.messages_in += packets;
+        self.ls[l].slot_busy[s] += service;
+        if eng.mode == Mode::Dataflow {
+            self.ls[l].pending -= 1;
+            self.check_ready(l, t);
+        }
+    }
+
+    /// The chip rule: events served one by one, each neuron fires at most once per event.
+    fn serve_chip(&mut self, t: Ps, l: usize, s: usize, events: &[Msg]) {
+        let eng = self.eng;
+        let hw = &eng.hw.layers[l];
+        let p = &eng.prog[l];
+        let slot = p.slots[s];
+        let HwNeuron::If(params) = hw.neuron else {
+            return;
+        };
+        let f = p.f;
+        let tm = eng.tm;
+        let consumers = &hw.outputs;
+        let fan: u64 = consumers
+            .iter()
+            .map(|&h| eng.prog[h].slots.len() as u64)
+            .sum();
+        let mut clock = t.max(self.cores[slot.core].busy_until);
+        let begin = clock;
+        let mut spk = std::mem::take(&mut self.spk);
+        let mut out: Vec<Msg> = Vec::new();
+        for &(idx, val) in events {
+            for _ in 0..val.max(0) {
+                spk.clear();
+                let st = &mut self.ls[l];
+                let v = &mut st.v;
+                let mut syn = 0usize;
+                p.for_targets(idx as usize, |pos, wb| {
+                    let (f0, f1) = p.frange(&slot, pos);
+                    let base = pos * f;
+                    for o in f0..f1 {
+                        if dynapcnn::event(&mut v[base + o], p.wt[wb + o], &params) {
+                            spk.push((o as u32, pos as u32));
+                        }
+                    }
+                    syn += f1 - f0;
+                });
+                out.clear();
+                for &(o, pos) in &spk {
+                    st.spikes[pos as usize * f + o as usize] += 1;
+                    post_targets(hw, o as usize, pos as usize, |q| {
+                        st.out_sum[q] += 1;
+                        out.push((q as u32, 1));
+                    });
+                }
+                let msgs = out.len() as u64 * fan;
+                let service = tm.msg_in
+                    + syn as u64 * tm.synop
+                    + spk.len() as u64 * tm.spike
+                    + msgs * tm.msg_out;
+                clock += service;
+                let sc = &mut st.slot_counts[s];
+                sc.synops += syn as u64;
+                sc.neuron_updates += syn as u64;
+                sc.messages_in += 1;
+                sc.spikes += spk.len() as u64;
+                st.slot_busy[s] += service;
+                if !out.is_empty() {
+                    self.send(l, s, clock, &out);
+                }
+            }
+        }
+        self.spk = spk;
+        let c = &mut self.cores[slot.core];
+        c.busy_ps += clock - begin;
+        c.busy_until = clock;
+        c.used = true;
+    }
+
+    /// Sends events from slot `s` of layer `l`, leaving at `depart`, to every core of every
+    /// consumer layer.
+    fn send(&mut self, l: usize, s: usize, depart: Ps, events: &[Msg]) {
+        let eng = self.eng;
+        let from = eng.prog[l].slots[s].core;
+        let packets = self.packets(events);
+        for &h in &eng.hw.layers[l].outputs {
+            for (hs, to) in eng.prog[h].slots.iter().enumerate() {
+                let r = self.mesh.send(from, to.core, depart, packets);
+                let sc = &mut self.ls[l].slot_counts[s];
+                sc.messages_out += packets;
+                sc.hops_ew += r.hops_ew;
+                sc.hops_ns += r.hops_ns;
+                self.q.push(
+                    r.arrival,
+                    Phase::Deliver,
+                    Ev::Batch {
+                        layer: h,
+                        slot: hs,
+                        events: events.to_vec(),
+                    },
+                );
+                if eng.mode == Mode::Dataflow {
+                    self.ls[h].pending += 1;
+                }
+            }
+        }
+    }
+
+    /// A layer updates its neurons (sinabs rule, Akida, Loihi step).
+    fn fire(&mut self, t: Ps, l: usize) {
+        let eng = self.eng;
+        let hw = &eng.hw.layers[l];
+        let p = &eng.prog[l];
+        let (f, np) = (p.f, p.p);
+        let nslots = p.slots.len();
+        let mut out = std::mem::take(&mut self.out);
+        out.clear();
+        let mut slot_spikes = vec![0u64; nslots];
+        let st = &mut self.ls[l];
+        match hw.neuron {
+            HwNeuron::If(params) => {
+                for pos in 0..np {
+                    for o in 0..f {
+                        let q = pos * f + o;
+                        let x = st.acc[q] + hw.bias[o];
+                        st.acc[q] = 0;
+                        let n = dynapcnn::step(&mut st.v[q], x, &params);
+                        if n > 0 {
+                            st.spikes[q] += n;
+                            let sl = p.slot_of(o * np + pos);
+                            slot_spikes[sl] += n as u64;
+                            if st.pooled.is_empty() {
+                                let qq = o * np + pos;
+                                st.out_sum[qq] += n as i64;
+                                out.push((qq as u32, n as i32, sl as u32));
+                            } else {
+                                let (pooled, ps_) = (&mut st.pooled, &mut st.pooled_slot);
+                                post_targets(hw, o, pos, |qq| {
+                                    pooled[qq] += n as i32;
+                                    ps_[qq] = sl as u32;
+                                });
+                            }
+                        }
+                    }
+                }
+                if !st.pooled.is_empty() {
+                    for (qq, x) in st.pooled.iter_mut().enumerate() {
+                        if *x > 0 {
+                            st.out_sum[qq] += *x as i64;
+                            out.push((qq as u32, *x, st.pooled_slot[qq]));
+                            *x = 0;
+                        }
+                    }
+                }
+            }
+            HwNeuron::Lif(params) => {
+                for pos in 0..np {
+                    for o in 0..f {
+                        let q = pos * f + o;
+                        let a = loihi::weight_exp_shift(st.acc[q] as i64, params.weight_exp);
+                        st.acc[q] = 0;
+                        if loihi::lif_step(&mut st.u[q], &mut st.v[q], a, &params) {
+                            st.spikes[q] += 1;
+                            let qq = o * np + pos;
+                            let sl = p.slot_of(qq);
+                            slot_spikes[sl] += 1;
+                            st.out_sum[qq] += 1;
+                            out.push((qq as u32, 1, sl as u32));
+                        }
+                    }
+                }
+            }
+            HwNeuron::Akida(_) | HwNeuron::None => {
+                for pos in 0..np {
+                    for o in 0..f {
+                        let q = pos * f + o;
+                        st.pot[q] = st.acc[q] as i64 + hw.bias[o] as i64;
+                        st.acc[q] = 0;
+                    }
+                }
+                let act = |x: i64| match hw.neuron {
+                    HwNeuron::Akida(a) => a.apply(x),
+                    _ => x,
+                };
+                let (ph, pw) = (hw.post_shape.h, hw.post_shape.w);
+                let ow = hw.out_shape.w;
+                for o in 0..f {
+                    for py in 0..ph {
+                        for px in 0..pw {
+                            let (val, first) = match &hw.pool {
+                                None => (st.pot[(py * ow + px) * f + o], py * ow + px),
+                                Some(pl) => {
+                                    let mut best = i64::MIN;
+                                    let mut first = usize::MAX;
+                                    for dy in 0..pl.kernel[0] {
+                                        let y = (py * pl.stride[0] + dy).checked_sub(pl.pad[0]);
+                                        let Some(y) = y.filter(|&y| y < hw.out_shape.h) else {
+                                            continue;
+                                        };
+                                        for dx in 0..pl.kernel[1] {
+                                            let x = (px * pl.stride[1] + dx).checked_sub(pl.pad[1]);
+                                            let Some(x) = x.filter(|&x| x < ow) else {
+                                                continue;
+                                            };
+                                            best = best.max(st.pot[(y * ow + x) * f + o]);
+                                            first = first.min(y * ow + x);
+                                        }
+                                    }
+                                    (best, first)
+                                }
+                            };
+                            if first == usize::MAX {
+                                continue;
+                            }
+                            let a = act(val);
+                            let qq = (o * ph + py) * pw + px;
+                            st.out_sum[qq] += a;
+                            if a != 0 {
+                                let sl = p.slot_of(o * np + first);
+                                slot_spikes[sl] += 1;
+                                out.push((
+                                    qq as u32,
+                                    a.clamp(i32::MIN as i64, i32::MAX as i64) as i32,
+                                    sl as u32,
+                                ));
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let tm = eng.tm;
+        let fan: u64 = hw
+            .outputs
+            .iter()
+            .map(|&h| eng.prog[h].slots.len() as u64)
+            .sum();
+        let counts = self.counts_as_events();
+        for (s, (&slot, &nspk)) in p.slots.iter().zip(&slot_spikes).enumerate() {
+            let mine: Vec<Msg> = out
+                .iter()
+                .filter(|e| e.2 as usize == s)
+                .map(|e| (e.0, e.1))
+                .collect();
+            let packets = if counts {
+                mine.iter().map(|e| e.1.max(0) as u64).sum()
+            } else {
+                mine.len() as u64
+            };
+            let n = (slot.hi - slot.lo) as u64;
+            let service = n * tm.neuron + nspk * tm.spike + packets * fan * tm.msg_out;
+            self.cores[slot.core].serve(t, service);
+            let depart = self.cores[slot.core].busy_until;
+            let st = &mut self.ls[l];
+            st.slot_busy[s] += service;
+            let sc = &mut st.slot_counts[s];
+            sc.neuron_updates += n;
+            sc.spikes += nspk;
+            if !mine.is_empty() {
+                self.send(l, s, depart, &mine);
+            }
+        }
+        self.out = out;
+        if eng.mode == Mode::Dataflow {
+            for &h in &hw.outputs {
+                self.ls[h].sources_left -= 1;
+                self.check_ready(h, t);
+            }
+        }
+    }
+
+    fn finish(self, latency: Ps, barriers: u64) -> FrameResult {
+        let eng = self.eng;
+        let mut layers = Vec::with_capacity(eng.prog.len());
+        let mut cores: Vec<CoreStat> = eng
+            .cores
+            .iter()
+            .map(|&id| CoreStat {
+                id,
+                layer: usize::MAX,
+                counts: Counts::default(),
+                busy_ps: self.cores[id].busy_ps,
+                barrier_wait_ps: self.cores[id].barrier_wait_ps,
+            })
+            .collect();
+        for (l, p) in eng.prog.iter().enumerate() {
+            let st = &self.ls[l];
+            let mut c = Counts::default();
+            let mut busy = 0;
+            for (s, slot) in p.slots.iter().enumerate() {
+                c.add(&st.slot_counts[s]);
+                busy += st.slot_busy[s];
+                if let Ok(k) = cores.binary_search_by_key(&slot.core, |k| k.id) {
+                    cores[k].counts.add(&st.slot_counts[s]);
+                    if cores[k].layer == usize::MAX {
+                        cores[k].layer = l;
+                    }
+                }
+            }
+            let mut ids: Vec<usize> = p.slots.iter().map(|s| s.core).collect();
+            ids.dedup();
+            layers.push(LayerStat {
+                name: eng.hw.layers[l].name.clone(),
+                cores: ids,
+                counts: c,
+                busy_ps: busy,
+            });
+        }
+        for k in &mut cores {
+            k.counts.barrier_waits = self.cores[k.id].counts.barrier_waits;
+        }
+        let links = self
+            .mesh
+            .used_links()
+            .into_iter()
+            .map(|(node, dir, counts)| LinkStat { node, dir, counts })
+            .collect();
+        let output = eng
+            .hw
+            .outputs
+            .first()
+            .map(|&o| self.ls[o].out_sum.clone())
+            .unwrap_or_default();
+        let traces = if self.traces {
+            eng.prog
+                .iter()
+                .zip(&self.ls)
+                .map(|(p, st)| {
+                    let n = p.f * p.p;
+                    let corder = |v: &dyn Fn(usize) -> i64| -> Vec<i64> {
+                        (0..n).map(|i| v((i % p.p) * p.f + i / p.p)).collect()
+                    };
+                    let spikes = if st.spikes.is_empty() {
+                        Vec::new()
+                    } else {
+                        corder(&|q| st.spikes[q] as i64)
+                            .into_iter()
+                            .map(|x| x as u64)
+                            .collect()
+                    };
+                    let state = if !st.pot.is_empty() {
+                        corder(&|q| st.pot[q])
+                    } else {
+                        corder(&|q| st.v[q] as i64)
+                    };
+                    let current = if st.u.is_empty() {
+                        Vec::new()
+                    } else {
+                        corder(&|q| st.u[q] as i64)
+                    };
+                    LayerTrace {
+                        spikes,
+                        state,
+                        current,
+                        output: st.out_sum.clone(),
+                    }
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
+        FrameResult {
+            stats: FrameStats {
+                latency_ps: latency,
+                steps: eng.steps,
+                barriers,
+                input_events: self.input_events,
+                cores,
+                layers,
+                links,
+                output,
+                warnings: Vec::new(),
+            },
+            traces,
+        }
+    }
+}

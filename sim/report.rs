@@ -1,0 +1,528 @@
+//! Counters x the chip's energy and timing tables: energy split, latency, utilisation and
+//! power, as a serialisable [`RunReport`].
+//!
+//! Counts are integers and come from the engine; this module only multiplies them by the
+//! chip's constants. Floats appear only here, and are derived deterministically from integers
+//! in a fixed order, so the JSON is byte-identical for identical counts.
+
+use serde::Serialize;
+
+use crate::chip::{ChipSpec, Energy};
+use crate::engine::core::Counts;
+use crate::engine::mesh::LinkCounts;
+
+/// One core's counts in one inference.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct CoreStat {
+    /// Core id.
+    pub id: usize,
+    /// Hardware layer it serves.
+    pub layer: usize,
+    /// Counters.
+    pub counts: Counts,
+    /// Service time, ps.
+    pub busy_ps: u64,
+    /// Idle time before barriers, ps.
+    pub barrier_wait_ps: u64,
+}
+
+/// One hardware layer's counts in one inference (summed over its cores).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LayerStat {
+    /// Name of its weight layer.
+    pub name: String,
+    /// Cores it uses.
+    pub cores: Vec<usize>,
+    /// Counters.
+    pub counts: Counts,
+    /// Service time summed over its cores, ps.
+    pub busy_ps: u64,
+}
+
+/// One directed link's counts in one inference.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LinkStat {
+    /// Node the link leaves.
+    pub node: usize,
+    /// Direction (`east`, `west`, `north`, `south`).
+    pub dir: &'static str,
+    /// Counters.
+    pub counts: LinkCounts,
+}
+
+/// Everything the engine measured for one inference.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FrameStats {
+    /// First input event to the end of the last work (time-stepped: the last barrier), ps.
+    pub latency_ps: u64,
+    /// Time steps simulated.
+    pub steps: usize,
+    /// Barriers passed.
+    pub barriers: u64,
+    /// Input events injected.
+    pub input_events: u64,
+    /// Cores in the layout, by id.
+    pub cores: Vec<CoreStat>,
+    /// Hardware layers.
+    pub layers: Vec<LayerStat>,
+    /// Links that carried packets.
+    pub links: Vec<LinkStat>,
+    /// The output layer's values summed over steps (spike counts; Akida: activations or
+    /// potentials), C order.
+    pub output: Vec<i64>,
+    /// Things the user should know (ignored parameters, ...).
+    pub warnings: Vec<String>,
+}
+
+/// Energy by where it is spent, uJ.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct EnergySplit {
+    /// Synaptic operations.
+    pub synapse_uj: f64,
+    /// Neuron updates and spike generation.
+    pub neuron_uj: f64,
+    /// Messages and mesh hops.
+    pub network_uj: f64,
+    /// Static power over the latency.
+    pub static_uj: f64,
+}
+
+impl EnergySplit {
+    fn of(e: &Energy, c: &Counts, latency_ps: u64) -> EnergySplit {
+        const PJ_TO_UJ: f64 = 1e-6;
+        EnergySplit {
+            synapse_uj: c.synops as f64 * e.synop_pj * PJ_TO_UJ,
+            neuron_uj: (c.neuron_updates as f64 * e.neuron_update_pj
+                + c.spikes as f64 * e.spike_pj)
+                * PJ_TO_UJ,
+            network_uj: (c.messages_out as f64 * e.message_pj
+                + c.hops_ew as f64 * e.hop_ew_pj
+                + c.hops_ns as f64 * e.hop_ns_pj)
+                * PJ_TO_UJ,
+            // mW x us = nJ.
+            static_uj: e.static_mw * ps_to_us(latency_ps) * 1e-3,
+        }
+    }
+
+    /// Total, uJ.
+    pub fn total(&self) -> f64 {
+        self.synapse_uj + self.neuron_uj + self.network_uj + self.static_uj
+    }
+
+    fn add(&mut self, o: &EnergySplit) {
+        self.synapse_uj += o.synapse_uj;
+        self.neuron_uj += o.neuron_uj;
+        self.network_uj += o.network_uj;
+        self.static_uj += o.static_uj;
+    }
+}
+
+fn ps_to_us(ps: u64) -> f64 {
+    ps as f64 * 1e-6
+}
+
+fn power_mw(energy_uj: f64, latency_us: f64) -> f64 {
+    if latency_us > 0.0 {
+        energy_uj / latency_us * 1e3
+    } else {
+        0.0
+    }
+}
+
+/// The decoded output. For the ball models the output layer is the x population (first
+/// half) then the y population (second half); `x` and `y` are their argmax (first maximum).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct Output {
+    /// Argmax of the first half (absent for an odd-sized output).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub x: Option<usize>,
+    /// Argmax of the second half.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub y: Option<usize>,
+    /// Raw values (spike counts, or Akida activations / potentials), C order.
+    pub counts: Vec<i64>,
+}
+
+impl Output {
+    /// Decodes raw output values.
+    pub fn decode(values: &[i64]) -> Output {
+        let argmax = |v: &[i64]| {
+            v.iter()
+                .enumerate()
+                .fold(None, |best: Option<(usize, i64)>, (i, &x)| match best {
+                    Some((_, b)) if b >= x => best,
+                    _ => Some((i, x)),
+                })
+                .map(|b| b.0)
+        };
+        let (x, y) = if !values.is_empty() && values.len().is_multiple_of(2) {
+            let (a, b) = values.split_at(values.len() / 2);
+            (argmax(a), argmax(b))
+        } else {
+            (None, None)
+        };
+        Output {
+            x,
+            y,
+            counts: values.to_vec(),
+        }
+    }
+}
+
+/// One inference (one input frame).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct InferenceReport {
+    /// Position in the input list.
+    pub index: usize,
+    /// First input event to final output, us.
+    pub latency_us: f64,
+    /// Latency in NP clock cycles (chips with a clock).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub latency_cycles: Option<u64>,
+    /// Synaptic operations.
+    pub synops: u64,
+    /// Spikes.
+    pub spikes: u64,
+    /// Neuron updates.
+    pub neuron_updates: u64,
+    /// Messages between cores.
+    pub messages: u64,
+    /// Link traversals.
+    pub hops: u64,
+    /// Input events.
+    pub input_events: u64,
+    /// Barriers.
+    pub barrier_waits: u64,
+    /// Energy, uJ.
+    pub energy_uj: f64,
+    /// Energy split.
+    pub energy: EnergySplit,
+    /// Average power, mW.
+    pub power_mw: f64,
+    /// Decoded output.
+    pub output: Output,
+    /// Cores whose offered synop rate exceeds the chip's ceiling (the chip would stall).
+    pub stalled_cores: Vec<usize>,
+}
+
+/// One hardware layer over the whole run.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LayerReport {
+    /// Name of its weight layer.
+    pub name: String,
+    /// Cores.
+    pub cores: Vec<usize>,
+    /// Counters.
+    #[serde(flatten)]
+    pub counts: Counts,
+    /// Service time summed over its cores, us.
+    pub busy_us: f64,
+    /// Busy time / (cores x run time).
+    pub utilisation: f64,
+}
+
+/// One core over the whole run.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CoreReport {
+    /// Core id.
+    pub id: usize,
+    /// Mesh coordinates `[x, y]`.
+    pub coords: [usize; 2],
+    /// Hardware layer it serves.
+    pub layer: String,
+    /// Counters.
+    #[serde(flatten)]
+    pub counts: Counts,
+    /// Service time, us.
+    pub busy_us: f64,
+    /// Idle time before barriers, us.
+    pub barrier_wait_us: f64,
+    /// Busy time / run time.
+    pub utilisation: f64,
+    /// Highest offered synaptic-operation rate of any inference, per second.
+    pub offered_synops_per_s: f64,
+    /// The offered rate exceeded the chip's ceiling in some inference.
+    pub stalled: bool,
+}
+
+/// One directed link over the whole run.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LinkReport {
+    /// Node it leaves.
+    pub node: usize,
+    /// Direction.
+    pub dir: &'static str,
+    /// Packets.
+    pub messages: u64,
+    /// Busy time, us.
+    pub busy_us: f64,
+}
+
+/// What a run reports: whole-run totals (sums over inferences; `latency_us` is the total
+/// simulated time of the inferences back to back), then per-inference, per-layer, per-core and
+/// per-link detail, with the resolved chip, the model, the seed and the tool version.
+#[derive(Debug, Clone, Serialize)]
+pub struct RunReport {
+    /// `neurochip`.
+    pub tool: &'static str,
+    /// Crate version.
+    pub version: &'static str,
+    /// Model name.
+    pub model: String,
+    /// Run seed.
+    pub seed: u64,
+    /// Seed the model's random weights were drawn with, if any.
+    pub model_seed: Option<u64>,
+    /// Engine mode (`asynchronous_chip_rule`, `asynchronous_sinabs_rule`, `layer_sequential`,
+    /// `time_stepped`).
+    pub mode: &'static str,
+    /// Time steps per inference.
+    pub steps: usize,
+    /// Inferences run.
+    pub inferences_run: usize,
+    /// Total simulated time, us.
+    pub latency_us: f64,
+    /// Total in NP clock cycles (chips with a clock).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub latency_cycles: Option<u64>,
+    /// Synaptic operations.
+    pub synops: u64,
+    /// Spikes.
+    pub spikes: u64,
+    /// Neuron updates.
+    pub neuron_updates: u64,
+    /// Messages between cores.
+    pub messages: u64,
+    /// Link traversals.
+    pub hops: u64,
+    /// Barriers.
+    pub barrier_waits: u64,
+    /// Energy, uJ.
+    pub energy_uj: f64,
+    /// Energy split, uJ.
+    pub energy: EnergySplit,
+    /// Average power, mW.
+    pub power_mw: f64,
+    /// The last inference's decoded output.
+    pub output: Output,
+    /// Some core's offered synop rate exceeded the ceiling: the real chip would stall.
+    pub stalled: bool,
+    /// Warnings (deduplicated, in order of appearance).
+    pub warnings: Vec<String>,
+    /// Per inference.
+    pub inferences: Vec<InferenceReport>,
+    /// Per hardware layer.
+    pub layers: Vec<LayerReport>,
+    /// Per core.
+    pub cores: Vec<CoreReport>,
+    /// Per used link.
+    pub links: Vec<LinkReport>,
+    /// The resolved chip.
+    pub chip: ChipSpec,
+}
+
+/// What [`build`] needs besides the counts.
+#[derive(Debug, Clone)]
+pub struct ReportMeta<'a> {
+    /// The chip.
+    pub chip: &'a ChipSpec,
+    /// Model name.
+    pub model: &'a str,
+    /// Run seed.
+    pub seed: u64,
+    /// Model weight seed.
+    pub model_seed: Option<u64>,
+    /// Engine mode name.
+    pub mode: &'static str,
+    /// Real time one inference's input stands for, s (for the offered synop rate).
+    pub input_window_s: f64,
+    /// Whether the chip's synop ceiling applies (asynchronous chips).
+    pub check_stall: bool,
+}
+
+fn cycles(chip: &ChipSpec, ps: u64) -> Option<u64> {
+    (chip.timing.clock_mhz > 0.0).then(|| (ps as f64 * chip.timing.clock_mhz * 1e-6).ceil() as u64)
+}
+
+/// Builds the report from per-inference stats (in input order).
+pub fn build(meta: &ReportMeta<'_>, frames: &[FrameStats]) -> RunReport {
+    let chip = meta.chip;
+    let e = &chip.energy;
+    let ceiling = chip.timing.max_synops_per_s_per_core;
+    let mut total = Counts::default();
+    let mut total_ps = 0u64;
+    let mut energy = EnergySplit::default();
+    let mut inferences = Vec::with_capacity(frames.len());
+    let mut warnings: Vec<String> = Vec::new();
+    let mut layers: Vec<LayerReport> = Vec::new();
+    let mut cores: Vec<CoreReport> = Vec::new();
+    let mut links: Vec<LinkReport> = Vec::new();
+    let mut barriers = 0;
+    for (i, f) in frames.iter().enumerate() {
+        let mut c = Counts::default();
+        for k in &f.cores {
+            c.add(&k.counts);
+        }
+        let split = EnergySplit::of(e, &c, f.latency_ps);
+        let lat = ps_to_us(f.latency_ps);
+        let mut stalled_cores = Vec::new();
+        for (j, k) in f.cores.iter().enumerate() {
+            let rate = if meta.input_window_s > 0.0 {
+                k.counts.synops as f64 / (meta.input_window_s * f.steps.max(1) as f64)
+            } else {
+                0.0
+            };
+            let stalled = meta.check_stall && ceiling > 0.0 && rate > ceiling;
+            if stalled {
+                stalled_cores.push(k.id);
+            }
+            if j >= cores.len() {
+                let (x, y) = chip.mesh.coords(k.id);
+                cores.push(CoreReport {
+                    id: k.id,
+                    coords: [x, y],
+                    layer: f
+                        .layers
+                        .get(k.layer)
+                        .map(|l| l.name.clone())
+                        .unwrap_or_default(),
+                    counts: Counts::default(),
+                    busy_us: 0.0,
+                    barrier_wait_us: 0.0,
+                    utilisation: 0.0,
+                    offered_synops_per_s: 0.0,
+                    stalled: false,
+                });
+            }
+            let r = &mut cores[j];
+            r.counts.add(&k.counts);
+            r.busy_us += ps_to_us(k.busy_ps);
+            r.barrier_wait_us += ps_to_us(k.barrier_wait_ps);
+            r.offered_synops_per_s = r.offered_synops_per_s.max(rate);
+            r.stalled |= stalled;
+        }
+        for (j, l) in f.layers.iter().enumerate() {
+            if j >= layers.len() {
+                layers.push(LayerReport {
+                    name: l.name.clone(),
+                    cores: l.cores.clone(),
+                    counts: Counts::default(),
+                    busy_us: 0.0,
+                    utilisation: 0.0,
+                });
+            }
+            layers[j].counts.add(&l.counts);
+            layers[j].busy_us += ps_to_us(l.busy_ps);
+        }
+        for l in &f.links {
+            match links
+                .iter_mut()
+                .find(|r| r.node == l.node && r.dir == l.dir)
+            {
+                Some(r) => {
+                    r.messages += l.counts.messages;
+                    r.busy_us += ps_to_us(l.counts.busy_ps);
+                }
+                None => links.push(LinkReport {
+                    node: l.node,
+                    dir: l.dir,
+                    messages: l.counts.messages,
+                    busy_us: ps_to_us(l.counts.busy_ps),
+                }),
+            }
+        }
+        for w in &f.warnings {
+            if !warnings.contains(w) {
+                warnings.push(w.clone());
+            }
+        }
+        total.add(&c);
+        total_ps += f.latency_ps;
+        energy.add(&split);
+        barriers += f.barriers;
+        inferences.push(InferenceReport {
+            index: i,
+            latency_us: lat,
+            latency_cycles: cycles(chip, f.latency_ps),
+            synops: c.synops,
+            spikes: c.spikes,
+            neuron_updates: c.neuron_updates,
+            messages: c.messages_out,
+            hops: c.hops_ew + c.hops_ns,
+            input_events: f.input_events,
+            barrier_waits: f.barriers,
+            energy_uj: split.total(),
+            energy: split,
+            power_mw: power_mw(split.total(), lat),
+            output: Output::decode(&f.output),
+            stalled_cores,
+        });
+    }
+    links.sort_by(|a, b| (a.node, a.dir).cmp(&(b.node, b.dir)));
+    let run_us = ps_to_us(total_ps);
+    for l in &mut layers {
+        let denom = run_us * l.cores.len().max(1) as f64;
+        l.utilisation = if denom > 0.0 { l.busy_us / denom } else { 0.0 };
+    }
+    for c in &mut cores {
+        c.utilisation = if run_us > 0.0 {
+            c.busy_us / run_us
+        } else {
+            0.0
+        };
+    }
+    let stalled = cores.iter().any(|c| c.stalled);
+    if stalled {
+        warnings.push(format!(
+            "offered synaptic-operation rate exceeds the chip's ceiling of {ceiling:e}/s on cores {:?}: the real chip would stall",
+            cores.iter().filter(|c| c.stalled).map(|c| c.id).collect::<Vec<_>>()
+        ));
+    }
+    let output = inferences
+        .last()
+        .map(|i| i.output.clone())
+        .unwrap_or_else(|| Output::decode(&[]));
+    RunReport {
+        tool: "neurochip",
+        version: env!("CARGO_PKG_VERSION"),
+        model: meta.model.to_string(),
+        seed: meta.seed,
+        model_seed: meta.model_seed,
+        mode: meta.mode,
+        steps: frames.first().map(|f| f.steps).unwrap_or(0),
+        inferences_run: frames.len(),
+        latency_us: run_us,
+        latency_cycles: cycles(chip, total_ps),
+        synops: total.synops,
+        spikes: total.spikes,
+        neuron_updates: total.neuron_updates,
+        messages: total.messages_out,
+        hops: total.hops_ew + total.hops_ns,
+        barrier_waits: barriers,
+        energy_uj: energy.total(),
+        energy,
+        power_mw: power_mw(energy.total(), run_us),
+        output,
+        stalled,
+        warnings,
+        inferences,
+        layers,
+        cores,
+        links,
+        chip: chip.clone(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn output_argmax_takes_the_first_maximum() {
+        let o = Output::decode(&[0, 3, 3, 1, 5, 0]);
+        assert_eq!((o.x, o.y), (Some(1), Some(1)));
+        let o = Output::decode(&[0, 0]);
+        assert_eq!((o.x, o.y), (Some(0), Some(0)));
+        assert_eq!(Output::decode(&[1, 2, 3]).x, None);
+    }
+}
