@@ -203,6 +203,8 @@ pub struct InferenceReport {
     pub output: Output,
     /// Cores whose offered synop rate exceeds the chip's ceiling (the chip would stall).
     pub stalled_cores: Vec<usize>,
+    /// Per hardware layer in this inference.
+    pub layers: Vec<LayerReport>,
 }
 
 /// One hardware layer over the whole run.
@@ -440,6 +442,21 @@ pub fn build(meta: &ReportMeta<'_>, frames: &[FrameStats]) -> RunReport {
         total_ps += f.latency_ps;
         energy.add(&split);
         barriers += f.barriers;
+        let frame_layers = f
+            .layers
+            .iter()
+            .map(|l| {
+                let busy = ps_to_us(l.busy_ps);
+                let denom = lat * l.cores.len().max(1) as f64;
+                LayerReport {
+                    name: l.name.clone(),
+                    cores: l.cores.clone(),
+                    counts: l.counts,
+                    busy_us: busy,
+                    utilisation: if denom > 0.0 { busy / denom } else { 0.0 },
+                }
+            })
+            .collect();
         inferences.push(InferenceReport {
             index: i,
             latency_us: lat,
@@ -456,6 +473,7 @@ pub fn build(meta: &ReportMeta<'_>, frames: &[FrameStats]) -> RunReport {
             power_mw: power_mw(split.total(), lat),
             output: Output::decode(&f.output),
             stalled_cores,
+            layers: frame_layers,
         });
     }
     links.sort_by(|a, b| (a.node, a.dir).cmp(&(b.node, b.dir)));

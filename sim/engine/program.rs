@@ -190,25 +190,19 @@ impl PLayer {
             } => {
                 let hw = h * w;
                 let (c, y, x) = (idx / hw, (idx % hw) / w, idx % w);
-                for ky in 0..*kh {
-                    let t = y + ph;
-                    if t < ky || (t - ky) % sh != 0 {
-                        continue;
-                    }
-                    let oy = (t - ky) / sh;
-                    if oy >= *oh {
-                        continue;
-                    }
-                    for kx in 0..*kw {
-                        let u = x + pw;
-                        if u < kx || (u - kx) % sw != 0 {
-                            continue;
-                        }
-                        let ox = (u - kx) / sw;
-                        if ox >= *ow {
-                            continue;
-                        }
-                        visit(oy * ow + ox, ((c * kh + ky) * kw + kx) * self.f);
+                // Iterate the reached output rows and columns directly (two divisions per
+                // axis instead of one per kernel tap).
+                let (t, u) = (y + ph, x + pw);
+                let oy_lo = (t + 1).saturating_sub(*kh).div_ceil(*sh);
+                let oy_hi = (t / sh + 1).min(*oh);
+                let ox_lo = (u + 1).saturating_sub(*kw).div_ceil(*sw);
+                let ox_hi = (u / sw + 1).min(*ow);
+                for oy in oy_lo..oy_hi {
+                    let ky = t - oy * sh;
+                    let row = (c * kh + ky) * kw;
+                    for ox in ox_lo..ox_hi {
+                        let kx = u - ox * sw;
+                        visit(oy * ow + ox, (row + kx) * self.f);
                     }
                 }
             }

@@ -57,6 +57,8 @@ pub(super) struct Sim<'a> {
     /// Scratch: one input event's output spikes `(f, p)`.
     spk: Vec<(u32, u32)>,
     out: Vec<(u32, i32, u32)>,
+    /// Recycled batch vectors (saves an allocation per packet burst).
+    pool: Vec<Vec<Msg>>,
 }
 
 /// Post-pool C-order targets of neuron `(f, pos)`.
@@ -131,6 +133,7 @@ impl<'a> Sim<'a> {
             traces,
             spk: Vec::new(),
             out: Vec::new(),
+            pool: Vec::new(),
         }
     }
 
@@ -275,6 +278,9 @@ impl<'a> Sim<'a> {
                     } else {
                         self.serve_acc(t, layer, slot, &events);
                     }
+                    let mut events = events;
+                    events.clear();
+                    self.pool.push(events);
                 }
                 Ev::Fire { layer } => self.fire(t, layer),
             }
@@ -311,8 +317,21 @@ impl<'a> Sim<'a> {
         let f = p.f;
         let counts = eng.hw.arith == Arith::Dynapcnn;
         let mut syn = 0u64;
+        let full = p.slots.len() == 1;
         for &(idx, val) in events {
             let mut reach = 0usize;
+            if full && val == 1 {
+                // The common case (one core, binary event): whole contiguous rows.
+                p.for_targets(idx as usize, |pos, wb| {
+                    let row = &mut acc[pos * f..pos * f + f];
+                    for (a, &x) in row.iter_mut().zip(&p.wt[wb..wb + f]) {
+                        *a += x;
+                    }
+                    reach += f;
+                });
+                syn += reach as u64;
+                continue;
+            }
             p.for_targets(idx as usize, |pos, wb| {
                 let (f0, f1) = p.frange(&slot, pos);
                 let row = &mut acc[pos * f + f0..pos * f + f1];
@@ -364,7 +383,7 @@ impl<'a> Sim<'a> {
         let mut clock = t.max(self.cores[slot.core].busy_until);
         let begin = clock;
         let mut spk = std::mem::take(&mut self.spk);
-        let mut out: Vec<Msg> = Vec::new();
+        let mut out: Vec<Msg> = self.pool.pop().unwrap_or_default();
         for &(idx, val) in events {
             for _ in 0..val.max(0) {
                 spk.clear();
@@ -407,6 +426,8 @@ impl<'a> Sim<'a> {
             }
         }
         self.spk = spk;
+        out.clear();
+        self.pool.push(out);
         let c = &mut self.cores[slot.core];
         c.busy_ps += clock - begin;
         c.busy_until = clock;
@@ -426,13 +447,15 @@ impl<'a> Sim<'a> {
                 sc.messages_out += packets;
                 sc.hops_ew += r.hops_ew;
                 sc.hops_ns += r.hops_ns;
+                let mut batch = self.pool.pop().unwrap_or_default();
+                batch.extend_from_slice(events);
                 self.q.push(
                     r.arrival,
                     Phase::Deliver,
                     Ev::Batch {
                         layer: h,
                         slot: hs,
-                        events: events.to_vec(),
+                        events: batch,
                     },
                 );
                 if eng.mode == Mode::Dataflow {
@@ -490,20 +513,33 @@ impl<'a> Sim<'a> {
                 }
             }
             HwNeuron::Lif(params) => {
-                for pos in 0..np {
-                    for o in 0..f {
-                        let q = pos * f + o;
-                        let a = loihi::weight_exp_shift(st.acc[q] as i64, params.weight_exp);
-                        st.acc[q] = 0;
-                        if loihi::lif_step(&mut st.u[q], &mut st.v[q], a, &params) {
-                            st.spikes[q] += 1;
-                            let qq = o * np + pos;
-                            let sl = p.slot_of(qq);
-                            slot_spikes[sl] += 1;
-                            st.out_sum[qq] += 1;
-                            out.push((qq as u32, 1, sl as u32));
-                        }
+                // One tight pass over the state; the few spikes are addressed afterwards.
+                let (acc, u, v) = (&mut st.acc, &mut st.u, &mut st.v);
+                for (q, ((a, u), v)) in acc
+                    .iter_mut()
+                    .zip(u.iter_mut())
+                    .zip(v.iter_mut())
+                    .enumerate()
+                {
+                    if (*a | *u | *v) == 0 && params.bias == 0 {
+                        // At rest with no input: the step leaves it at rest (same result,
+                        // no arithmetic); the timing model still charges the update.
+                        continue;
                     }
+                    let x = loihi::weight_exp_shift(*a as i64, params.weight_exp);
+                    *a = 0;
+                    if loihi::lif_step(u, v, x, &params) {
+                        out.push((q as u32, 1, 0));
+                    }
+                }
+                for e in out.iter_mut() {
+                    let q = e.0 as usize;
+                    st.spikes[q] += 1;
+                    let qq = (q % f) * np + q / f;
+                    let sl = p.slot_of(qq);
+                    slot_spikes[sl] += 1;
+                    st.out_sum[qq] += 1;
+                    *e = (qq as u32, 1, sl as u32);
                 }
             }
             HwNeuron::Akida(_) | HwNeuron::None => {

@@ -58,11 +58,10 @@ impl LifParams {
 /// `sign(p) * (|p| >> 12)`: Lava's decay rounds toward zero.
 #[inline]
 pub fn trunc0(p: i64) -> i64 {
-    if p < 0 {
-        -((-p) >> DECAY_SHIFT)
-    } else {
-        p >> DECAY_SHIFT
-    }
+    // Branch-free |p| >> 12 with p's sign: this runs once per neuron per step.
+    let s = p >> 63;
+    let m = ((p ^ s) - s) >> DECAY_SHIFT;
+    (m ^ s) - s
 }
 
 /// One bit-accurate LIF step for one neuron. `a_in` is what the Dense delivered this step

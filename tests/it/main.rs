@@ -1,3 +1,4 @@
 //! Integration tests: one binary, a module per area.
 
 mod engine;
+mod nets;

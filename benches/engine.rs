@@ -1,0 +1,80 @@
+//! Engine throughput: a 1 ms ball frame through the DynapCNN ball network on speck2f (chip
+//! rule, full timing), the Loihi 2 ball network for 20 steps, and a synthetic ~1 M-synapse
+//! layered network for 100 steps. Throughput is reported in synaptic events per second.
+
+use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use neurochip::chip;
+use neurochip::engine::{Engine, Frame, Layout, RunOptions};
+use neurochip::model::Network;
+
+#[path = "../tests/it/nets.rs"]
+mod nets;
+
+fn case(c: &mut Criterion, name: &str, chip: &str, net: Network, frame: Frame, steps: usize) {
+    let chip = chip::load(chip).unwrap();
+    let layout = Layout::sequential(&chip, &net).unwrap();
+    let opts = RunOptions {
+        steps,
+        ..RunOptions::default()
+    };
+    let eng = Engine::new(&chip, &net, &layout, &opts).unwrap();
+    let stats = eng.simulate(&frame, false).unwrap().stats;
+    let synops: u64 = stats.cores.iter().map(|k| k.counts.synops).sum();
+    let spikes: u64 = stats.cores.iter().map(|k| k.counts.spikes).sum();
+    eprintln!(
+        "{name}: {} active inputs, {synops} synops, {spikes} spikes, {} neuron updates, simulated latency {:.3} us",
+        frame.active(),
+        stats.cores.iter().map(|k| k.counts.neuron_updates).sum::<u64>(),
+        stats.latency_ps as f64 * 1e-6
+    );
+    for l in &stats.layers {
+        eprintln!(
+            "  {:8} cores {:?}: {} synops, {} spikes",
+            l.name, l.cores, l.counts.synops, l.counts.spikes
+        );
+    }
+    let mut g = c.benchmark_group(name);
+    g.throughput(Throughput::Elements(synops));
+    g.bench_function("simulate", |b| {
+        b.iter(|| eng.simulate(std::hint::black_box(&frame), false).unwrap())
+    });
+    g.finish();
+}
+
+fn engine(c: &mut Criterion) {
+    case(
+        c,
+        "dynapcnn_ball_frame",
+        "speck2f",
+        nets::ball_dynapcnn_w(1, (-0.3, 0.6), (-0.5, 0.55)),
+        nets::ball_frame(30.0, 34.0),
+        1,
+    );
+    case(
+        c,
+        "loihi2_ball_20_steps",
+        "loihi2",
+        nets::ball_loihi2_w(1, [(-6, 14), (-8, 8), (-3, 3), (-12, 24)]),
+        nets::ball_frame(30.0, 34.0),
+        20,
+    );
+    let frame = {
+        let f = nets::random_frame(5, 0.1);
+        // The synthetic network reads 32 x 32: take the top-left quarter.
+        let data: Vec<bool> = (0..32 * 32)
+            .map(|i| f.data[(i / 32) * 64 + i % 32] != 0)
+            .collect();
+        Frame::from_binary(32, 32, &data).unwrap()
+    };
+    case(
+        c,
+        "synthetic_1m_100_steps",
+        "loihi2",
+        nets::synthetic_1m(1),
+        frame,
+        100,
+    );
+}
+
+criterion_group!(benches, engine);
+criterion_main!(benches);
