@@ -54,7 +54,7 @@ fn engine(c: &mut Criterion) {
         c,
         "loihi2_ball_20_steps",
         "loihi2",
-        nets::ball_loihi2_w(1, [(-6, 14), (-8, 8), (-3, 3), (-12, 24)]),
+        nets::ball_loihi2_w(1, [(-6, 14), (-8, 8), (-3, 4), (-12, 24)]),
         nets::ball_frame(30.0, 34.0),
         20,
     );

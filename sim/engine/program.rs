@@ -43,6 +43,10 @@ pub(crate) struct PLayer {
     /// Conv `[c][ky][kx][f]`, linear `[j][f]`.
     pub wt: Vec<i32>,
     pub slots: Vec<Slot>,
+    /// One slot holding every neuron.
+    pub full: bool,
+    /// Per slot, per output position: the channel range it holds (multi-slot layers).
+    pub franges: Vec<Vec<(u32, u32)>>,
 }
 
 impl PLayer {
@@ -137,21 +141,44 @@ impl PLayer {
                 });
             }
         }
-        Ok(PLayer {
+        let full = slots.len() == 1 && slots[0].lo == 0 && slots[0].hi == n;
+        let mut pl = PLayer {
             geo,
             f,
             p,
             wt,
             slots,
-        })
+            full,
+            franges: Vec::new(),
+        };
+        if !full {
+            pl.franges = pl
+                .slots
+                .iter()
+                .map(|s| {
+                    (0..p)
+                        .map(|pos| {
+                            let (a, b) = pl.frange_calc(s, pos);
+                            (a as u32, b as u32)
+                        })
+                        .collect()
+                })
+                .collect();
+        }
+        Ok(pl)
     }
 
-    /// Channels of position `pos` that slot `s` holds.
+    /// Channels of position `pos` that slot number `s` holds.
     #[inline]
-    pub fn frange(&self, s: &Slot, pos: usize) -> (usize, usize) {
-        if s.lo == 0 && s.hi == self.f * self.p {
+    pub fn frange(&self, s: usize, pos: usize) -> (usize, usize) {
+        if self.full {
             return (0, self.f);
         }
+        let (a, b) = self.franges[s][pos];
+        (a as usize, b as usize)
+    }
+
+    fn frange_calc(&self, s: &Slot, pos: usize) -> (usize, usize) {
         let up = |b: usize| {
             if b > pos {
                 (b - pos).div_ceil(self.p).min(self.f)

@@ -309,7 +309,7 @@ impl<'a> Sim<'a> {
         let p = &eng.prog[l];
         let slot = p.slots[s];
         let st = &mut self.ls[l];
-        let acc = if eng.mode == Mode::Stepped {
+        let acc: &mut [i32] = if eng.mode == Mode::Stepped {
             &mut st.acc_next
         } else {
             &mut st.acc
@@ -317,37 +317,40 @@ impl<'a> Sim<'a> {
         let f = p.f;
         let counts = eng.hw.arith == Arith::Dynapcnn;
         let mut syn = 0u64;
-        let full = p.slots.len() == 1;
+        let full = p.full;
         for &(idx, val) in events {
+            let mult = if counts { val.max(0) as u64 } else { 1 };
             let mut reach = 0usize;
-            if full && val == 1 {
-                // The common case (one core, binary event): whole contiguous rows.
+            if s == 0 {
+                // The arithmetic does not depend on placement: the first core's copy of the
+                // event updates whole rows; every core (this one included) counts its own
+                // neurons for its synops and service time.
                 p.for_targets(idx as usize, |pos, wb| {
                     let row = &mut acc[pos * f..pos * f + f];
-                    for (a, &x) in row.iter_mut().zip(&p.wt[wb..wb + f]) {
-                        *a += x;
+                    let w = &p.wt[wb..wb + f];
+                    if val == 1 {
+                        for (a, &x) in row.iter_mut().zip(w) {
+                            *a += x;
+                        }
+                    } else {
+                        for (a, &x) in row.iter_mut().zip(w) {
+                            *a += x * val;
+                        }
                     }
-                    reach += f;
+                    if full {
+                        reach += f;
+                    } else {
+                        let (f0, f1) = p.frange(s, pos);
+                        reach += f1 - f0;
+                    }
                 });
-                syn += reach as u64;
-                continue;
+            } else {
+                p.for_targets(idx as usize, |pos, _| {
+                    let (f0, f1) = p.frange(s, pos);
+                    reach += f1 - f0;
+                });
             }
-            p.for_targets(idx as usize, |pos, wb| {
-                let (f0, f1) = p.frange(&slot, pos);
-                let row = &mut acc[pos * f + f0..pos * f + f1];
-                let w = &p.wt[wb + f0..wb + f1];
-                if val == 1 {
-                    for (a, &x) in row.iter_mut().zip(w) {
-                        *a += x;
-                    }
-                } else {
-                    for (a, &x) in row.iter_mut().zip(w) {
-                        *a += x * val;
-                    }
-                }
-                reach += f1 - f0;
-            });
-            syn += reach as u64 * if counts { val.max(0) as u64 } else { 1 };
+            syn += reach as u64 * mult;
         }
         let packets = self.packets(events);
         let service = packets * eng.tm.msg_in + syn * eng.tm.synop;
@@ -391,11 +394,11 @@ impl<'a> Sim<'a> {
                 let v = &mut st.v;
                 let mut syn = 0usize;
                 p.for_targets(idx as usize, |pos, wb| {
-                    let (f0, f1) = p.frange(&slot, pos);
-                    let base = pos * f;
-                    for o in f0..f1 {
-                        if dynapcnn::event(&mut v[base + o], p.wt[wb + o], &params) {
-                            spk.push((o as u32, pos as u32));
+                    let (f0, f1) = p.frange(s, pos);
+                    let row = &mut v[pos * f + f0..pos * f + f1];
+                    for (o, (x, &w)) in row.iter_mut().zip(&p.wt[wb + f0..wb + f1]).enumerate() {
+                        if dynapcnn::event(x, w, &params) {
+                            spk.push(((f0 + o) as u32, pos as u32));
                         }
                     }
                     syn += f1 - f0;

@@ -151,7 +151,8 @@ pub fn step(v: &mut i32, input: i32, p: &IfParams) -> u32 {
 /// however far above threshold (the surplus stays with subtractive reset); `v = max(v, min_v)`.
 #[inline]
 pub fn event(v: &mut i32, w: i32, p: &IfParams) -> bool {
-    let mut x = add_state(*v, w);
+    // A 16-bit state plus an 8-bit weight cannot overflow i32: clamp only.
+    let mut x = (*v + w).clamp(STATE_MIN, STATE_MAX);
     let fired = x >= p.threshold;
     if fired {
         x = match p.reset {

@@ -232,7 +232,7 @@ pub fn synthetic_1m(seed: u64) -> Network {
         layers,
         seed,
         |i, r| {
-            let hi = if i == 0 { 8 } else { 4 };
+            let hi = if i == 0 { 8 } else { 6 };
             r.random_range(-4..=hi) as f32
         },
     )
