@@ -128,7 +128,7 @@ pub fn run(hw: &HwNet, frame: &Frame, steps: usize) -> Result<Vec<LayerTrace>, D
         .data
         .iter()
         .map(|&v| match hw.arith {
-            Arith::Dynapcnn => v as i64,
+            Arith::Dynapcnn => v.min(crate::engine::MAX_INPUT_COUNT) as i64,
             Arith::Loihi => i64::from(v != 0),
             Arith::Akida => v.min(255) as i64,
         })
@@ -181,7 +181,7 @@ pub fn run(hw: &HwNet, frame: &Frame, steps: usize) -> Result<Vec<LayerTrace>, D
                     for (i, &c) in cur.iter().enumerate() {
                         let o = i / np;
                         let mut v = tr.state[i] as i32;
-                        let n = dynapcnn::step(&mut v, c as i32 + l.bias[o], &p);
+                        let n = dynapcnn::step(&mut v, (c as i32).saturating_add(l.bias[o]), &p);
                         tr.state[i] = v as i64;
                         tr.spikes[i] += n as u64;
                         if n > 0 {

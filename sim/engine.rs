@@ -39,6 +39,10 @@ mod sim;
 
 pub use queue::{Phase, Ps, Queue};
 
+/// Largest DynapCNN input count per pixel and frame that is honoured (larger counts are
+/// clipped): more is surely a unit error.
+pub const MAX_INPUT_COUNT: u32 = sim::MAX_COUNT;
+
 /// Why a run could not happen. All variants are fatal for the run.
 #[derive(Debug, thiserror::Error)]
 pub enum EngineError {
@@ -66,7 +70,8 @@ pub enum EngineError {
 pub struct Frame {
     /// (C, H, W).
     pub shape: Shape,
-    /// One value per element. DynapCNN: events at that pixel; Loihi: a spike if non-zero;
+    /// One value per element. DynapCNN: events at that pixel (clipped at
+    /// [`MAX_INPUT_COUNT`]); Loihi: a spike if non-zero;
     /// Akida: the uint8 pixel value (clipped at 255).
     pub data: Vec<u32>,
 }

@@ -351,7 +351,8 @@ impl HwNet {
                 v.iter()
                     .map(|&x| {
                         let r = x.round_ties_even();
-                        if r.abs() < (1 << 24) as f32 {
+                        // Chips hold at most 9-bit weights; 2^15 keeps int32 sums safe.
+                        if r.abs() < (1 << 15) as f32 {
                             Ok(r as i32)
                         } else {
                             Err(unsupported(

@@ -8,6 +8,10 @@ use crate::dense::LayerTrace;
 use crate::neuron::{dynapcnn, loihi, Arith, HwLayer, HwNeuron};
 use crate::report::{CoreStat, FrameStats, LayerStat, LinkStat};
 
+/// Largest DynapCNN input count per pixel and frame: more is surely a unit error, and would
+/// only make the chip rule serve billions of events.
+pub(crate) const MAX_COUNT: u32 = 1 << 16;
+
 /// An event value: spike count (DynapCNN), 1 (Loihi), activation or potential (Akida).
 type Msg = (u32, i32);
 
@@ -159,7 +163,7 @@ impl<'a> Sim<'a> {
             .filter(|(_, &v)| v != 0)
             .map(|(i, &v)| {
                 let val = match arith {
-                    Arith::Dynapcnn => v.min(i32::MAX as u32) as i32,
+                    Arith::Dynapcnn => v.min(MAX_COUNT) as i32,
                     Arith::Loihi => 1,
                     Arith::Akida => v.min(255) as i32,
                 };
@@ -330,11 +334,11 @@ impl<'a> Sim<'a> {
                     let w = &p.wt[wb..wb + f];
                     if val == 1 {
                         for (a, &x) in row.iter_mut().zip(w) {
-                            *a += x;
+                            *a = a.wrapping_add(x);
                         }
                     } else {
                         for (a, &x) in row.iter_mut().zip(w) {
-                            *a += x * val;
+                            *a = a.wrapping_add(x.wrapping_mul(val));
                         }
                     }
                     if full {
@@ -484,7 +488,7 @@ impl<'a> Sim<'a> {
                 for pos in 0..np {
                     for o in 0..f {
                         let q = pos * f + o;
-                        let x = st.acc[q] + hw.bias[o];
+                        let x = st.acc[q].saturating_add(hw.bias[o]);
                         st.acc[q] = 0;
                         let n = dynapcnn::step(&mut st.v[q], x, &params);
                         if n > 0 {
