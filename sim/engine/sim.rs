@@ -400,11 +400,9 @@ impl<'a> Sim<'a> {
                 p.for_targets(idx as usize, |pos, wb| {
                     let (f0, f1) = p.frange(s, pos);
                     let row = &mut v[pos * f + f0..pos * f + f1];
-                    for (o, (x, &w)) in row.iter_mut().zip(&p.wt[wb + f0..wb + f1]).enumerate() {
-                        if dynapcnn::event(x, w, &params) {
-                            spk.push(((f0 + o) as u32, pos as u32));
-                        }
-                    }
+                    dynapcnn::event_row(row, &p.wt[wb + f0..wb + f1], &params, |o| {
+                        spk.push(((f0 + o) as u32, pos as u32))
+                    });
                     syn += f1 - f0;
                 });
                 out.clear();

@@ -164,6 +164,30 @@ pub fn event(v: &mut i32, w: i32, p: &IfParams) -> bool {
     fired
 }
 
+/// [`event`] for one event reaching a row of neurons (one weight each); calls `spike(i)` for
+/// every neuron `i` of the row that fires.
+///
+/// Same results as calling [`event`] per neuron. Spikes are rare next to synaptic operations,
+/// so a row is first checked for any crossing and, without one, updated branch-free.
+#[inline]
+pub fn event_row(v: &mut [i32], w: &[i32], p: &IfParams, mut spike: impl FnMut(usize)) {
+    let any = v
+        .iter()
+        .zip(w)
+        .fold(false, |a, (&x, &wi)| a | (x + wi >= p.threshold));
+    if !any {
+        for (x, &wi) in v.iter_mut().zip(w) {
+            *x = (*x + wi).clamp(p.min_v, STATE_MAX);
+        }
+        return;
+    }
+    for (i, (x, &wi)) in v.iter_mut().zip(w).enumerate() {
+        if event(x, wi, p) {
+            spike(i);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -259,6 +283,21 @@ mod tests {
         let mut v = 0;
         assert!(event(&mut v, 25, &pz));
         assert_eq!(v, 0);
+    }
+
+    #[test]
+    fn event_row_equals_event_per_neuron() {
+        let pr = p(100, -300, Reset::Subtract);
+        let w = [127, -128, 60, 5, -1, 127];
+        for start in [-400, -290, 0, 40, 99, 32700] {
+            let mut a = [start, start + 3, start - 7, 50, -300, 32767];
+            let mut b = a;
+            let mut fired = vec![];
+            event_row(&mut a, &w, &pr, |i| fired.push(i));
+            let want: Vec<usize> = (0..6).filter(|&i| event(&mut b[i], w[i], &pr)).collect();
+            assert_eq!(a, b);
+            assert_eq!(fired, want);
+        }
     }
 
     #[test]
