@@ -358,3 +358,83 @@ fn bad_inputs_are_errors() {
     )
     .is_err());
 }
+
+mod geometry {
+    //! Random convolution geometries (kernel, stride, padding, channels, map size): the
+    //! engine's direct output-row iteration against the dense im2col reference.
+    use super::*;
+    use neurochip::model::{Neuron, Op, Padding, PoolKind};
+    use proptest::prelude::*;
+    use rand::{RngExt, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn frame(c: usize, h: usize, w: usize, seed: u64, max: u32) -> Frame {
+        let mut r = ChaCha8Rng::seed_from_u64(seed);
+        let data = (0..c * h * w)
+            .map(|_| {
+                if r.random_bool(0.3) {
+                    r.random_range(1..=max)
+                } else {
+                    0
+                }
+            })
+            .collect();
+        Frame::new(Shape::new(c, h, w), data).unwrap()
+    }
+
+    fn same(chip: &str, net: &Network, f: &Frame, steps: usize, rule: DynapRule) {
+        let chip = chip::load(chip).unwrap();
+        let layout = Layout::sequential(&chip, net).unwrap();
+        let opts = RunOptions {
+            steps,
+            dynapcnn_rule: rule,
+            ..RunOptions::default()
+        };
+        let eng = Engine::new(&chip, net, &layout, &opts).unwrap();
+        let got = eng.simulate(f, true).unwrap().traces;
+        let want = dense::run(eng.hw(), f, eng.steps()).unwrap();
+        assert_eq!(got, want);
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(24))]
+
+        #[test]
+        fn convs_match_dense(
+            c in 1usize..=3, h in 6usize..=14, w in 6usize..=14, k in 1usize..=5,
+            s in 1usize..=3, p in 0usize..=2, f in 1usize..=6, seed in 0u64..1000,
+        ) {
+            prop_assume!(k <= h + 2 * p && k <= w + 2 * p);
+            let input = Shape::new(c, h, w);
+            // Loihi: explicit padding, cross-correlation, one step of delay per layer.
+            let loihi = network("g-loihi", input, vec![
+                layer("c1", conv(f, k, s, Padding::Explicit([p, p])), lif()),
+                layer("c2", conv(3, 1, 1, Padding::Explicit([0, 0])), lif()),
+                layer("fl", Op::Flatten, Neuron::None),
+                layer("fc", linear(5), lif()),
+            ], seed, |_, r| r.random_range(-20..=40) as f32);
+            same("loihi2", &loihi, &frame(c, h, w, seed, 1), 6, DynapRule::Sinabs);
+            // DynapCNN (sinabs rule): sum pooling on the output path.
+            let oh = (h + 2 * p - k) / s + 1;
+            let ow = (w + 2 * p - k) / s + 1;
+            if oh >= 2 && ow >= 2 {
+                let dyn_net = network("g-dynap", input, vec![
+                    layer("c1", conv(f, k, s, Padding::Explicit([p, p])), msif(1.0)),
+                    layer("pl", pool(PoolKind::Sum, 2, Padding::Explicit([0, 0])), Neuron::None),
+                    layer("fl", Op::Flatten, Neuron::None),
+                    layer("fc", linear(5), msif(1.0)),
+                ], seed, |_, r| r.random_range(-0.3..0.9));
+                same("speck2f", &dyn_net, &frame(c, h, w, seed, 3), 3, DynapRule::Sinabs);
+            }
+            // Akida: SAME padding, max pooling, and a flipped-kernel second convolution.
+            let akida = network("g-akida", input, vec![
+                layer("c1", conv(f, k, s, Padding::Same), act(4, 1.0)),
+                layer("c2", conv(3, 3, 1, Padding::Same), Neuron::None),
+                layer("pl", pool(PoolKind::Max, 2, Padding::Same), act(2, 3.0)),
+                layer("fl", Op::Flatten, Neuron::None),
+                layer("fc", linear(5), Neuron::None),
+            ], seed, |_, r| r.random_range(-7..=7) as f32);
+            same("akd1000", &akida, &frame(c, h, w, seed, 255), 1, DynapRule::Sinabs);
+        }
+    }
+}
