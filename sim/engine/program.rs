@@ -198,6 +198,14 @@ impl PLayer {
         self.slots.iter().position(|s| i < s.hi).unwrap_or(0)
     }
 
+    /// The `(position, weight row offset)` pairs [`Self::for_targets`] visits, into `buf`
+    /// (cleared first): lets a heavy per-row body run as a plain loop in its caller.
+    #[inline]
+    pub fn targets_into(&self, idx: usize, buf: &mut Vec<(u32, u32)>) {
+        buf.clear();
+        self.for_targets(idx, |pos, wb| buf.push((pos as u32, wb as u32)));
+    }
+
     /// Calls `visit(position, weight row offset)` for every output position that input
     /// position `idx` (C order over the input map) reaches.
     #[inline]

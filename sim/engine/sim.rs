@@ -63,6 +63,8 @@ pub(super) struct Sim<'a> {
     out: Vec<(u32, i32, u32)>,
     /// Recycled batch vectors (saves an allocation per packet burst).
     pool: Vec<Vec<Msg>>,
+    /// Scratch: the output rows one event reaches.
+    tg: Vec<(u32, u32)>,
 }
 
 /// Post-pool C-order targets of neuron `(f, pos)`.
@@ -138,6 +140,7 @@ impl<'a> Sim<'a> {
             spk: Vec::new(),
             out: Vec::new(),
             pool: Vec::new(),
+            tg: Vec::new(),
         }
     }
 
@@ -390,6 +393,7 @@ impl<'a> Sim<'a> {
         let mut clock = t.max(self.cores[slot.core].busy_until);
         let begin = clock;
         let mut spk = std::mem::take(&mut self.spk);
+        let mut tg = std::mem::take(&mut self.tg);
         let mut out: Vec<Msg> = self.pool.pop().unwrap_or_default();
         for &(idx, val) in events {
             for _ in 0..val.max(0) {
@@ -397,14 +401,16 @@ impl<'a> Sim<'a> {
                 let st = &mut self.ls[l];
                 let v = &mut st.v;
                 let mut syn = 0usize;
-                p.for_targets(idx as usize, |pos, wb| {
+                p.targets_into(idx as usize, &mut tg);
+                for &(pos, wb) in &tg {
+                    let (pos, wb) = (pos as usize, wb as usize);
                     let (f0, f1) = p.frange(s, pos);
                     let row = &mut v[pos * f + f0..pos * f + f1];
                     dynapcnn::event_row(row, &p.wt[wb + f0..wb + f1], &params, |o| {
                         spk.push(((f0 + o) as u32, pos as u32))
                     });
                     syn += f1 - f0;
-                });
+                }
                 out.clear();
                 for &(o, pos) in &spk {
                     st.spikes[pos as usize * f + o as usize] += 1;
@@ -431,6 +437,7 @@ impl<'a> Sim<'a> {
             }
         }
         self.spk = spk;
+        self.tg = tg;
         out.clear();
         self.pool.push(out);
         let c = &mut self.cores[slot.core];
