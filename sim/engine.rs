@@ -22,6 +22,28 @@
 //!
 //! Latency is from the first input event to the end of the last work (time stepped: the end
 //! of the last barrier). Counters are integers; [`crate::report`] turns them into energy.
+//!
+//! # Arithmetic vs placement
+//!
+//! The neuron arithmetic does not depend on the layout: the first core of a layer applies
+//! each event to whole output rows, while every core counts (and is charged for) the synaptic
+//! operations on its own neurons. Layers split over cores therefore give the same potentials
+//! and spikes as one core, which the tests check against [`crate::dense`].
+//!
+//! # Speed (criterion, `cargo bench --bench engine -- --warm-up-time 1 --measurement-time 3`)
+//!
+//! Measured on the shared 2-core development machine (other builds running, so wall-clock
+//! figures vary by up to 2x between runs; the quietest run is given):
+//!
+//! | case | work | time | synaptic events/s |
+//! |---|---|---|---|
+//! | DynapCNN ball frame (108 px), speck2f, chip rule, full timing | 17,252 synops, 425 spikes, 4 cores | 65 us | 260 M |
+//! | Loihi 2 ball, 20 steps | 2.03 M synops, 17,851 spikes, 399 k neuron updates, 5 cores | 2.07 ms | 0.98 G |
+//! | synthetic 950 k synapses (1024-512-512-256-128 LIF), 100 steps | 47.4 M synops | 7.9 ms | 6.0 G |
+//!
+//! A run simulates on one host thread (rayon only spreads independent frames), so these are
+//! per-host-core rates. Peak
+//! memory of a Loihi 2 ball test run (engine and dense reference together): 27 MB.
 
 use serde::Serialize;
 
