@@ -361,9 +361,7 @@ impl<'a> Sim<'a> {
         }
         let packets = self.packets(events);
         let service = packets * eng.tm.msg_in + syn * eng.tm.synop;
-        let c = &mut self.cores[slot.core];
-        let begin = c.serve(t, service);
-        let _ = begin;
+        self.cores[slot.core].serve(t, service);
         let sc = &mut self.ls[l].slot_counts[s];
         sc.synops += syn;
         sc.messages_in += packets;

@@ -438,3 +438,26 @@ mod geometry {
         }
     }
 }
+
+#[test]
+fn overloaded_dynapcnn_core_is_flagged() {
+    let chip = chip::load("speck2f").unwrap();
+    let net = ball_dynapcnn_w(1, (-0.3, 0.6), (-0.5, 0.55));
+    let layout = Layout::sequential(&chip, &net).unwrap();
+    let frame = random_frame(3, 0.1);
+    let run = |frame_us: f64| {
+        let opts = RunOptions {
+            frame_us,
+            ..RunOptions::default()
+        };
+        engine::run(&chip, &net, &layout, std::slice::from_ref(&frame), &opts).unwrap()
+    };
+    // A 1 ms frame offers well under the 1e9 synops/s ceiling.
+    let calm = run(1000.0);
+    assert!(!calm.stalled && calm.inferences[0].stalled_cores.is_empty());
+    // The same events squeezed into 1 us exceed it on layer 0's core.
+    let busy = run(1.0);
+    assert!(busy.stalled);
+    assert!(busy.inferences[0].stalled_cores.contains(&0));
+    assert!(busy.warnings.iter().any(|w| w.contains("stall")));
+}
