@@ -45,11 +45,18 @@ impl LifParams {
                 "vth = {vth}, bias_exp = {bias_exp} or weight_exp = {weight_exp} out of range"
             ));
         }
+        // The effective bias must fit the 24-bit state it is added to.
+        let bias = bias_mant
+            .checked_mul(1 << bias_exp)
+            .filter(|b| b.abs() < MAX_UV)
+            .ok_or_else(|| {
+                format!("bias_mant {bias_mant} << bias_exp {bias_exp} exceeds the 24-bit state")
+            })?;
         Ok(LifParams {
             du,
             dv,
             vth,
-            bias: bias_mant << bias_exp,
+            bias,
             weight_exp,
         })
     }
@@ -218,6 +225,14 @@ mod tests {
         // shift 2: -3 >> 2 = -1 -> -4; clip -255 >> 2 = -64 -> -256
         assert_eq!(w, vec![-4, -256]);
         assert!(encode_weights(&mut [1, -1], 10).is_err());
+    }
+
+    #[test]
+    fn parameters_out_of_range_are_errors() {
+        assert!(LifParams::new(4096, 0, 1, 0, 0, 0).is_err());
+        assert!(LifParams::new(0, 0, 1, 1 << 20, 4, 0).is_err());
+        assert!(LifParams::new(0, 0, 1, i64::MAX, 24, 0).is_err());
+        assert_eq!(LifParams::new(0, 0, 1, -3, 4, 0).unwrap().bias, -48);
     }
 
     #[test]
