@@ -32,14 +32,14 @@
 //!
 //! # Speed (criterion, `cargo bench --bench engine -- --warm-up-time 1 --measurement-time 3`)
 //!
-//! Measured on the shared 2-core development machine (other builds running, so wall-clock
-//! figures vary by up to 2x between runs; the quietest run is given):
+//! Measured on the shared 2-core development machine with other builds running, so
+//! wall-clock figures vary between runs: the range over the final runs is given.
 //!
 //! | case | work | time | synaptic events/s |
 //! |---|---|---|---|
-//! | DynapCNN ball frame (108 px), speck2f, chip rule, full timing | 17,252 synops, 425 spikes, 4 cores | 65 us | 260 M |
-//! | Loihi 2 ball, 20 steps | 2.03 M synops, 17,851 spikes, 399 k neuron updates, 5 cores | 2.07 ms | 0.98 G |
-//! | synthetic 950 k synapses (1024-512-512-256-128 LIF), 100 steps | 47.4 M synops | 7.9 ms | 6.0 G |
+//! | DynapCNN ball frame (108 px), speck2f, chip rule, full timing | 17,252 synops, 425 spikes, 4 cores | 65-97 us | 180-260 M |
+//! | Loihi 2 ball, 20 steps | 2.03 M synops, 17,851 spikes, 399 k neuron updates, 5 cores | 1.9-2.9 ms | 0.7-1.07 G |
+//! | synthetic 950 k synapses (1024-512-512-256-128 LIF), 100 steps | 47.4 M synops | 7.9-9.3 ms | 5.1-6.0 G |
 //!
 //! A run simulates on one host thread (rayon only spreads independent frames), so these are
 //! per-host-core rates. Peak
