@@ -2,7 +2,9 @@
 
 mod bad_input;
 mod common;
+mod engine;
 mod map_golden;
 mod map_props;
+mod nets;
 mod nir;
 mod trace;
