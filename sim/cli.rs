@@ -3,6 +3,7 @@
 use clap::{Parser, Subcommand};
 
 pub mod map;
+pub mod run;
 pub mod trace;
 
 /// What a subcommand concluded, mapped to the exit code by `main`.
@@ -28,6 +29,10 @@ pub enum Command {
     Chips(map::ChipsArgs),
     /// Place a network onto a chip, or list every constraint it violates.
     Map(map::MapArgs),
+    /// Map and simulate a network on a chip's event-driven model.
+    Run(run::RunArgs),
+    /// The shipped ball models on their chips, beside the seed paper's measurements.
+    Compare(run::CompareArgs),
     /// Event-camera recordings: info, convert, frames.
     Trace(trace::TraceArgs),
     /// Synthesise table-tennis ball flights as events with ground truth.
@@ -38,6 +43,8 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<Outcome> {
     match cli.command {
         Command::Chips(a) => map::run_chips(a),
         Command::Map(a) => map::run_map(a),
+        Command::Run(a) => run::run_run(a),
+        Command::Compare(a) => run::run_compare(a),
         Command::Trace(a) => trace::run_trace(a),
         Command::Synth(a) => trace::run_synth(a),
     }
