@@ -249,27 +249,41 @@ fn load_npy(path: &Path, shape: Shape) -> anyhow::Result<Vec<Input>> {
         path.display()
     );
     anyhow::ensure!(n > 0 && n <= 1 << 20, "{}: {n} frames", path.display());
+    let ctx = || format!("{}: truncated or corrupt data", path.display());
     let values: Vec<f64> = match npy.dtype() {
         npyz::DType::Plain(t) if t.type_char() == npyz::TypeChar::Float && t.size_field() == 4 => {
-            npy.into_vec::<f32>()?.into_iter().map(f64::from).collect()
+            npy.into_vec::<f32>()
+                .with_context(ctx)?
+                .into_iter()
+                .map(f64::from)
+                .collect()
         }
-        npyz::DType::Plain(t) if t.type_char() == npyz::TypeChar::Float => npy.into_vec::<f64>()?,
+        npyz::DType::Plain(t) if t.type_char() == npyz::TypeChar::Float => {
+            npy.into_vec::<f64>().with_context(ctx)?
+        }
         npyz::DType::Plain(t) if t.type_char() == npyz::TypeChar::Bool => npy
             .into_vec::<bool>()?
             .into_iter()
             .map(|b| b as u8 as f64)
             .collect(),
         npyz::DType::Plain(t) if t.type_char() == npyz::TypeChar::Uint && t.size_field() == 1 => {
-            npy.into_vec::<u8>()?.into_iter().map(f64::from).collect()
+            npy.into_vec::<u8>()
+                .with_context(ctx)?
+                .into_iter()
+                .map(f64::from)
+                .collect()
         }
         npyz::DType::Plain(t) if t.type_char() == npyz::TypeChar::Int && t.size_field() == 8 => npy
             .into_vec::<i64>()?
             .into_iter()
             .map(|v| v as f64)
             .collect(),
-        npyz::DType::Plain(t) if t.type_char() == npyz::TypeChar::Int && t.size_field() == 4 => {
-            npy.into_vec::<i32>()?.into_iter().map(f64::from).collect()
-        }
+        npyz::DType::Plain(t) if t.type_char() == npyz::TypeChar::Int && t.size_field() == 4 => npy
+            .into_vec::<i32>()
+            .with_context(ctx)?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
         d => anyhow::bail!(
             "{}: unsupported dtype {d:?} (use bool, uint8, int32/64 or float)",
             path.display()

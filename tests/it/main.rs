@@ -7,4 +7,5 @@ mod map_golden;
 mod map_props;
 mod nets;
 mod nir;
+mod run_cli;
 mod trace;

@@ -1,0 +1,153 @@
+//! `neurochip run` and `compare` through the real binary: JSON contract, exit codes,
+//! determinism across thread counts, inputs from .npy and recordings.
+
+use crate::common::{neurochip, tempdir};
+use serde_json::Value;
+
+fn json(args: &[&str]) -> Value {
+    let r = neurochip(args);
+    assert_eq!(r.code, 0, "{}\n{}", r.stdout, r.stderr);
+    serde_json::from_str(&r.stdout).unwrap_or_else(|e| panic!("bad JSON ({e}): {}", r.stdout))
+}
+
+#[test]
+fn run_json_has_the_contract_keys() {
+    for (chip, model) in [
+        ("speck2f", "models/ball-dynapcnn.toml"),
+        ("akd1000", "models/ball-akida.toml"),
+        ("loihi2", "models/ball-loihi2.toml"),
+    ] {
+        let v = json(&[
+            "run", "--chip", chip, "--model", model, "--frames", "2", "--json",
+        ]);
+        for k in [
+            "latency_us",
+            "synops",
+            "spikes",
+            "neuron_updates",
+            "energy_uj",
+            "power_mw",
+            "output",
+            "seed",
+            "version",
+            "chip",
+            "model",
+            "inferences",
+            "layers",
+            "cores",
+            "placement",
+            "detection",
+        ] {
+            assert!(v.get(k).is_some(), "{chip}: key {k} missing");
+        }
+        assert!(v["latency_us"].as_f64().unwrap() > 0.0);
+        assert_eq!(v["inferences"].as_array().unwrap().len(), 2);
+        assert_eq!(v["chip"]["name"], chip);
+        let e = &v["energy"];
+        let sum: f64 = ["synapse_uj", "neuron_uj", "network_uj", "static_uj"]
+            .iter()
+            .map(|k| e[k].as_f64().unwrap())
+            .sum();
+        assert!((sum - v["energy_uj"].as_f64().unwrap()).abs() < 1e-9 * sum.max(1.0));
+    }
+}
+
+#[test]
+fn run_is_byte_identical_across_thread_counts() {
+    let a = neurochip(&["run", "--frames", "6", "--json", "--threads", "1"]);
+    let b = neurochip(&["run", "--frames", "6", "--json", "--threads", "3"]);
+    assert_eq!(a.code, 0, "{}", a.stderr);
+    assert_eq!(a.stdout, b.stdout);
+}
+
+#[test]
+fn run_rejected_network_exits_1() {
+    let r = neurochip(&[
+        "run",
+        "--chip",
+        "speck2f",
+        "--model",
+        "models/ball-loihi2.toml",
+    ]);
+    assert_eq!(r.code, 1, "{}", r.stderr);
+    assert!(r.stdout.contains("kernel_memory"));
+}
+
+fn npy_u8(shape: &[usize], data: &[u8]) -> Vec<u8> {
+    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+    let mut header = format!(
+        "{{'descr': '|u1', 'fortran_order': False, 'shape': ({}), }}",
+        dims.join(", ")
+    );
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(' ');
+    }
+    header.push('\n');
+    let mut out = b"\x93NUMPY\x01\x00".to_vec();
+    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    out.extend_from_slice(header.as_bytes());
+    out.extend_from_slice(data);
+    out
+}
+
+#[test]
+fn run_reads_npy_frames_and_rejects_bad_ones() {
+    let d = tempdir("npy-frames");
+    let mut px = vec![0u8; 2 * 64 * 64];
+    for i in (0..px.len()).step_by(37) {
+        px[i] = 1;
+    }
+    std::fs::write(d.join("f.npy"), npy_u8(&[2, 64, 64], &px)).unwrap();
+    let v = json(&[
+        "run",
+        "--input",
+        d.join("f.npy").to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(v["inferences"].as_array().unwrap().len(), 2);
+    assert!(v["synops"].as_u64().unwrap() > 0);
+    std::fs::write(d.join("bad.npy"), npy_u8(&[32, 32], &[1; 1024])).unwrap();
+    let r = neurochip(&["run", "--input", d.join("bad.npy").to_str().unwrap()]);
+    assert_eq!(r.code, 2);
+    assert!(
+        r.stderr.contains("bad.npy") && r.stderr.contains("32x32"),
+        "{}",
+        r.stderr
+    );
+    let full = npy_u8(&[64, 64], &[1; 4096]);
+    std::fs::write(d.join("cut.npy"), &full[..full.len() - 100]).unwrap();
+    let r = neurochip(&["run", "--input", d.join("cut.npy").to_str().unwrap()]);
+    assert_eq!(r.code, 2, "{}", r.stdout);
+    assert!(r.stderr.contains("cut.npy"), "{}", r.stderr);
+}
+
+#[test]
+fn sinabs_rule_spikes_at_least_as_much_as_the_chip_rule() {
+    let chip = json(&["run", "--frames", "4", "--json", "--dynapcnn-rule", "chip"]);
+    let sinabs = json(&[
+        "run",
+        "--frames",
+        "4",
+        "--json",
+        "--dynapcnn-rule",
+        "sinabs",
+    ]);
+    assert!(sinabs["spikes"].as_u64().unwrap() >= chip["spikes"].as_u64().unwrap());
+}
+
+#[test]
+fn compare_shows_all_three_chips_with_paper_values() {
+    let v = json(&["compare", "--frames", "2", "--json"]);
+    let rows = v.as_array().unwrap();
+    assert_eq!(rows.len(), 3);
+    for r in rows {
+        assert_eq!(r["ok"], true);
+        let t = r["inference_ms"].as_f64().unwrap();
+        assert!(
+            (r["time_ratio"].as_f64().unwrap() - t / r["paper_inference_ms"].as_f64().unwrap())
+                .abs()
+                < 1e-12
+        );
+    }
+    assert_eq!(rows[2]["steps"], 20);
+}
