@@ -170,15 +170,22 @@ pub fn load_inputs(
             .with_context(|| format!("cannot read ground truth {}", p.display()))?,
         None => Tracker::Centroid,
     };
-    let start = match (gt, &tracker) {
-        (Some(p), _) => Truth::load(p)?
-            .rows
-            .iter()
-            .find(|r| r.3)
-            .map(|r| (r.1 as f32, r.2 as f32)),
-        _ => None,
-    }
-    .unwrap_or((g.width as f32 / 2.0, g.height as f32 / 2.0));
+    let truth = gt.map(Truth::load).transpose()?;
+    let start = truth
+        .as_ref()
+        .and_then(|t| {
+            t.rows
+                .iter()
+                .find(|r| r.3)
+                .map(|r| (r.1 as f32, r.2 as f32))
+        })
+        .unwrap_or((g.width as f32 / 2.0, g.height as f32 / 2.0));
+    // With ground truth, only windows where the ball is in view are inferences worth
+    // running (the paper's test frames all show the ball).
+    let wanted = |f: &neurochip::trace::framing::Frame| match &truth {
+        Some(t) => t.at(f.t_start_us + f.window_us / 2).is_some() && f.set_pixels() > 0,
+        None => f.set_pixels() > 0,
+    };
     let cfg = FramerConfig {
         window_us: 1000,
         size: shape.h as u16,
@@ -191,7 +198,7 @@ pub fn load_inputs(
     let mut failed: Option<anyhow::Error> = None;
     let done = std::cell::Cell::new(false);
     let mut on_frame = |f: &neurochip::trace::framing::Frame| -> Option<(f32, f32)> {
-        if out.len() < max_frames && f.set_pixels() > 0 && failed.is_none() {
+        if out.len() < max_frames && wanted(f) && failed.is_none() {
             match Frame::new(shape, f.pixels.iter().map(|&p| p as u32).collect()) {
                 Ok(frame) => out.push(Input {
                     frame,
