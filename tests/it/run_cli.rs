@@ -122,7 +122,10 @@ fn run_reads_npy_frames_and_rejects_bad_ones() {
 }
 
 #[test]
-fn sinabs_rule_spikes_at_least_as_much_as_the_chip_rule() {
+fn dynapcnn_rule_selects_the_engine_mode() {
+    // The chip rule fires on transient potentials that the time-stepped sinabs rule would
+    // let later inputs cancel, so neither rule bounds the other's spike count; the mode and
+    // the synaptic work on the first layer (driven only by the input) must agree.
     let chip = json(&["run", "--frames", "4", "--json", "--dynapcnn-rule", "chip"]);
     let sinabs = json(&[
         "run",
@@ -132,7 +135,12 @@ fn sinabs_rule_spikes_at_least_as_much_as_the_chip_rule() {
         "--dynapcnn-rule",
         "sinabs",
     ]);
-    assert!(sinabs["spikes"].as_u64().unwrap() >= chip["spikes"].as_u64().unwrap());
+    assert_eq!(chip["mode"], "asynchronous_chip_rule");
+    assert_eq!(sinabs["mode"], "asynchronous_sinabs_rule");
+    assert_eq!(
+        chip["layers"][0]["counts"]["synops"],
+        sinabs["layers"][0]["counts"]["synops"]
+    );
 }
 
 #[test]
