@@ -174,51 +174,30 @@ pub struct HwNet {
     pub outputs: Vec<usize>,
 }
 
-/// Groups model layers into hardware layers: each weight layer plus the flatten / pool layers
-/// that follow it in a chain. Returns the groups (model indices, weight layer first).
+/// Groups model layers into hardware layers (the mapper's grouping, [`crate::map::groups`]:
+/// each weight layer plus the flatten / pool layers folded onto its output path), and
+/// refuses what the engine cannot compute. Returns model indices, weight layer first.
 pub fn hardware_groups(net: &Network) -> Result<Vec<Vec<usize>>, NeuronError> {
-    let mut group_of: Vec<Option<usize>> = vec![None; net.layers.len()];
-    let mut groups: Vec<Vec<usize>> = Vec::new();
-    for (i, l) in net.layers.iter().enumerate() {
-        match &l.op {
-            Op::Conv2d(_) | Op::Linear(_) => {
-                group_of[i] = Some(groups.len());
-                groups.push(vec![i]);
-            }
-            Op::Flatten | Op::Pool(_) => {
-                let src = match l.inputs.as_slice() {
-                    [s] => *s,
-                    _ => return Err(unsupported(
-                        &l.name,
-                        "a flatten or pooling layer must read exactly one weight layer's output",
-                    )),
-                };
-                let g = group_of[src]
-                    .filter(|&g| groups[g].last() == Some(&src))
-                    .ok_or_else(|| {
-                        unsupported(&l.name, "does not follow a convolution or linear layer")
-                    })?;
-                if net.consumers(src).len() != 1 {
-                    return Err(unsupported(
-                        &l.name,
-                        format!(
-                            "`{}` feeds several layers, so `{}` cannot run on its output path",
-                            net.layers[src].name, l.name
-                        ),
-                    ));
-                }
-                group_of[i] = Some(g);
-                groups[g].push(i);
-            }
-            _ => {
+    let groups = crate::map::groups(net);
+    for g in &groups {
+        let first = &net.layers[g.layers[0]];
+        if !first.has_weights() {
+            return Err(unsupported(
+                &first.name,
+                "does not follow a convolution or linear layer on its own path (one that feeds nothing else)",
+            ));
+        }
+        for &m in &g.layers[1..] {
+            let l = &net.layers[m];
+            if !matches!(l.op, Op::Flatten | Op::Pool(_)) {
                 return Err(unsupported(
                     &l.name,
                     format!("`{}` layers are not supported by the engine", l.kind()),
-                ))
+                ));
             }
         }
     }
-    Ok(groups)
+    Ok(groups.into_iter().map(|g| g.layers).collect())
 }
 
 impl HwNet {
