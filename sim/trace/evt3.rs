@@ -136,62 +136,15 @@ impl Evt3Decoder {
                 }
             };
         }
-        // Events go through a small stack buffer: the common words (EVT_ADDR_Y, EVT_ADDR_X,
-        // EVT_TIME_LOW, repeated EVT_TIME_HIGH, OTHERS/CONTINUED) are decoded without
-        // data-dependent branches, which the irregular word order of a real sensor would
-        // mispredict; everything else, and every problem, takes the general path below.
-        const BLK: usize = 512;
-        let mut buf = [Event::default(); BLK];
-        let mut nb = 0usize;
-        macro_rules! emit {
-            ($e:expr) => {{
-                buf[nb % BLK] = $e;
-                nb += 1;
-                if nb == BLK {
-                    out.extend_from_slice(&buf);
-                    nb = 0;
-                }
-            }};
-        }
-        let mut time_high = self.time_high;
         for (k, c) in words[i..].chunks_exact(2).enumerate() {
             let w = u16::from_le_bytes([c[0], c[1]]);
             let kind = w >> 12;
-            let v11 = w & 0x7ff;
-            let is_y = kind == 0;
-            let is_x = kind == 2;
-            let is_tl = kind == 6;
-            let is_th_same = (kind == 8) & ((w & 0xfff) == time_high);
-            let is_other = (kind == 7) | (kind == 0xA) | (kind == 0xE) | (kind == 0xF);
-            let nt = high_base + (w & 0xfff) as u64;
-            let x_ok = (v11 as u32) < width;
-            let fast =
-                (is_y | (is_x & x_ok & y_ok) | (is_tl & (nt >= t)) | is_th_same | is_other) & is_cd;
-            if fast {
-                y = if is_y { v11 } else { y };
-                y_ok = if is_y { v11 < height } else { y_ok };
-                have_y |= is_y;
-                t = if is_tl { nt } else { t };
-                other += is_other as u64;
-                buf[nb % BLK] = Event {
-                    t_us: t,
-                    x: v11,
-                    y,
-                    p: ((w >> 11) & 1) as u8,
-                };
-                nb += is_x as usize;
-                if nb == BLK {
-                    out.extend_from_slice(&buf);
-                    nb = 0;
-                }
-                continue;
-            }
             let off = || offset + (i + 2 * k) as u64;
             match kind {
                 0x2 => {
                     let x = (w & 0x7ff) as u32;
                     if x < width && y_ok {
-                        emit!(Event {
+                        out.push(Event {
                             t_us: t,
                             x: x as u16,
                             y,
@@ -236,7 +189,7 @@ impl Evt3Decoder {
                         while m != 0 {
                             let b = m.trailing_zeros();
                             m &= m - 1;
-                            emit!(Event {
+                            out.push(Event {
                                 t_us: t,
                                 x: (base_x + b) as u16,
                                 y,
@@ -249,7 +202,7 @@ impl Evt3Decoder {
                             m &= m - 1;
                             let x = base_x.saturating_add(b);
                             if x < width && y_ok {
-                                emit!(Event {
+                                out.push(Event {
                                     t_us: t,
                                     x: x as u16,
                                     y,
@@ -269,18 +222,18 @@ impl Evt3Decoder {
                 }
                 0x8 => {
                     let h = w & 0xfff;
-                    if h > time_high {
-                        time_high = h;
+                    if h > self.time_high {
+                        self.time_high = h;
                         high_base = self.time_of(h, 0);
                         t = high_base;
-                    } else if h == time_high {
-                    } else if time_high - h >= WRAP_THRESHOLD {
+                    } else if h == self.time_high {
+                    } else if self.time_high - h >= WRAP_THRESHOLD {
                         self.loops += 1;
-                        time_high = h;
+                        self.time_high = h;
                         high_base = self.time_of(h, 0);
                         t = high_base;
                     } else {
-                        let (prev, now) = (time_high, h);
+                        let (prev, now) = (self.time_high, h);
                         check!(ctx.problem(Problem::TimeBackwards, off(), || {
                             format!("EVT_TIME_HIGH goes back from {prev:#05x} to {now:#05x}")
                         }));
@@ -299,11 +252,6 @@ impl Evt3Decoder {
                 }
             }
         }
-        if nb > 0 {
-            out.extend_from_slice(&buf[..nb]);
-        }
-        self.time_high = time_high;
-
         ctx.stats.other += other;
         self.t = t;
         self.y = y;
