@@ -879,3 +879,48 @@ fn trace_frames_cli_writes_npy_following_the_ground_truth() {
     let rois = std::fs::read_to_string(d.join("f.rois.csv")).unwrap();
     assert_eq!(rois.lines().count(), n + 1);
 }
+
+#[test]
+fn trace_shipped_rally_is_what_the_documented_command_makes() {
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("traces/rally.raw");
+    let shipped_gt = Path::new(env!("CARGO_MANIFEST_DIR")).join("traces/rally_gt.csv");
+    let readme =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("traces/README.md"))
+            .unwrap();
+    assert!(readme.contains("--seed 2026 --duration-s 3 --flights 4 --clutter 2"));
+    let d = tmpdir("rally");
+    let (raw, gt) = (d.join("rally.raw"), d.join("rally_gt.csv"));
+    let out = run(&[
+        "synth",
+        "-o",
+        raw.to_str().unwrap(),
+        "--gt",
+        gt.to_str().unwrap(),
+        "--seed",
+        "2026",
+        "--duration-s",
+        "3",
+        "--flights",
+        "4",
+        "--clutter",
+        "2",
+        "--shot-noise-hz",
+        "0.03",
+        "--leak-hz",
+        "0.03",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        std::fs::metadata(&shipped).unwrap().len() <= 5 << 20,
+        "at most 5 MB"
+    );
+    assert!(
+        std::fs::read(&raw).unwrap() == std::fs::read(&shipped).unwrap()
+            && std::fs::read(&gt).unwrap() == std::fs::read(&shipped_gt).unwrap(),
+        "traces/rally.raw is stale: regenerate it with the command in traces/README.md"
+    );
+}
