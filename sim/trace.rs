@@ -22,6 +22,15 @@
 //! [`Stats`]. No size read from a file is ever used to allocate before the bytes it
 //! announces have actually been read.
 //!
+//! # Speed
+//!
+//! `cargo bench --bench trace` on the 2-core development VM (shared, so ranges over runs):
+//! EVT 3.0 of the real EVK4 file 50-62 M events/s (it is sparse: 3.85 words per event, so
+//! 200-240 M words/s, bound by the per-word dispatch, not by memory); a dense synthetic EVT 3.0
+//! stream 155-189 M events/s; `.dat` 140-205, EVT 2.0 200-300, AEDAT 4.0 11-13 (its file is
+//! mostly frame packets); framing 215-300 M events/s. A memcpy moves 15-16 GiB/s (read plus
+//! write) on the same machine.
+//!
 //! # Frames
 //!
 //! [`framing::Framer`] turns events into the paper's 1 ms, 64x64 binary frames cropped by a
