@@ -924,3 +924,28 @@ fn trace_shipped_rally_is_what_the_documented_command_makes() {
         "traces/rally.raw is stale: regenerate it with the command in traces/README.md"
     );
 }
+
+#[test]
+fn trace_every_real_recording_survives_the_evt3_writer() {
+    use neurochip::trace::writer::Evt3Writer;
+    for name in [
+        "gen3_640x480_evt2.raw",
+        "davis346.aedat4",
+        "evk4_imx636_same_recording.dat",
+    ] {
+        let Some(p) = recording(name) else {
+            continue;
+        };
+        let (events, r) = read_all(&p, &OpenOptions::default()).unwrap();
+        let mut w = Evt3Writer::new(Vec::new(), r.geometry().unwrap()).unwrap();
+        for e in &events {
+            w.push(e).unwrap();
+        }
+        let bytes = w.finish().unwrap();
+        let mut back = Reader::from_bytes(Path::new(name), bytes, &OpenOptions::default()).unwrap();
+        let mut again = Vec::new();
+        while back.read_batch(&mut again).unwrap() > 0 {}
+        assert_eq!(back.geometry(), r.geometry(), "{name}");
+        assert!(again == events, "{name}: events differ after EVT 3.0");
+    }
+}
