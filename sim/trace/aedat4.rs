@@ -192,6 +192,9 @@ impl Aedat4Decoder {
                     "no polarity stream with sizeX/sizeY in the AEDAT 4.0 header: give --geometry",
                 )),
             };
+        // A data-table position inside the header cannot be right: ignore it rather than
+        // silently read nothing.
+        let data_end = data_end.filter(|&e| e > input.offset);
         let streams = declared
             .into_iter()
             .map(|(id, kind, _, _)| Stream { id, kind })
