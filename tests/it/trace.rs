@@ -949,3 +949,60 @@ fn trace_every_real_recording_survives_the_evt3_writer() {
         assert!(again == events, "{name}: events differ after EVT 3.0");
     }
 }
+
+mod prop {
+    use super::*;
+    use neurochip::trace::writer::{CsvWriter, Evt3Writer};
+    use proptest::prelude::*;
+
+    /// Time steps (mostly small, sometimes across one or more 24-bit wraps), coordinates
+    /// and polarities inside a 64x48 sensor.
+    fn events() -> impl Strategy<Value = Vec<Event>> {
+        let step = prop_oneof![
+            8 => 0u64..3,
+            3 => 0u64..5000,
+            1 => 0u64..(1 << 26),
+        ];
+        proptest::collection::vec((step, 0u16..W, 0u16..H, 0u8..2), 0..300).prop_map(|v| {
+            let mut t = 0;
+            v.into_iter()
+                .map(|(dt, x, y, p)| {
+                    t += dt;
+                    Event { t_us: t, x, y, p }
+                })
+                .collect()
+        })
+    }
+
+    fn decode(bytes: Vec<u8>, name: &str) -> Vec<Event> {
+        let opts = OpenOptions {
+            geometry: Some(Geometry {
+                width: W,
+                height: H,
+            }),
+            ..OpenOptions::default()
+        };
+        let mut r = Reader::from_bytes(Path::new(name), bytes, &opts).unwrap();
+        let mut out = Vec::new();
+        while r.read_batch(&mut out).unwrap() > 0 {}
+        out
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(200))]
+
+        #[test]
+        fn trace_evt3_and_csv_writers_round_trip_any_ordered_stream(ev in events()) {
+            let mut w = Evt3Writer::new(Vec::new(), Geometry { width: W, height: H }).unwrap();
+            for e in &ev {
+                w.push(e).unwrap();
+            }
+            prop_assert_eq!(&decode(w.finish().unwrap(), "p.raw"), &ev);
+            let mut c = CsvWriter::new(Vec::new()).unwrap();
+            for e in &ev {
+                c.push(e).unwrap();
+            }
+            prop_assert_eq!(&decode(c.finish().unwrap(), "p.csv"), &ev);
+        }
+    }
+}
