@@ -27,7 +27,10 @@ pub fn drain(data: &[u8], format: Option<Format>) {
             }
             for e in &batch {
                 if let Some(g) = r.geometry() {
-                    assert!(e.x < g.width && e.y < g.height, "event outside the geometry");
+                    assert!(
+                        e.x < g.width && e.y < g.height,
+                        "event outside the geometry"
+                    );
                 }
                 assert!(e.t_us >= last, "time went backwards in the output");
                 assert!(e.p <= 1);
