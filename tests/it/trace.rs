@@ -879,3 +879,130 @@ fn trace_frames_cli_writes_npy_following_the_ground_truth() {
     let rois = std::fs::read_to_string(d.join("f.rois.csv")).unwrap();
     assert_eq!(rois.lines().count(), n + 1);
 }
+
+#[test]
+fn trace_shipped_rally_is_what_the_documented_command_makes() {
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("traces/rally.raw");
+    let shipped_gt = Path::new(env!("CARGO_MANIFEST_DIR")).join("traces/rally_gt.csv");
+    let readme =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("traces/README.md"))
+            .unwrap();
+    assert!(readme.contains("--seed 2026 --duration-s 3 --flights 4 --clutter 2"));
+    let d = tmpdir("rally");
+    let (raw, gt) = (d.join("rally.raw"), d.join("rally_gt.csv"));
+    let out = run(&[
+        "synth",
+        "-o",
+        raw.to_str().unwrap(),
+        "--gt",
+        gt.to_str().unwrap(),
+        "--seed",
+        "2026",
+        "--duration-s",
+        "3",
+        "--flights",
+        "4",
+        "--clutter",
+        "2",
+        "--shot-noise-hz",
+        "0.03",
+        "--leak-hz",
+        "0.03",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        std::fs::metadata(&shipped).unwrap().len() <= 5 << 20,
+        "at most 5 MB"
+    );
+    assert!(
+        std::fs::read(&raw).unwrap() == std::fs::read(&shipped).unwrap()
+            && std::fs::read(&gt).unwrap() == std::fs::read(&shipped_gt).unwrap(),
+        "traces/rally.raw is stale: regenerate it with the command in traces/README.md"
+    );
+}
+
+#[test]
+fn trace_every_real_recording_survives_the_evt3_writer() {
+    use neurochip::trace::writer::Evt3Writer;
+    for name in [
+        "gen3_640x480_evt2.raw",
+        "davis346.aedat4",
+        "evk4_imx636_same_recording.dat",
+    ] {
+        let Some(p) = recording(name) else {
+            continue;
+        };
+        let (events, r) = read_all(&p, &OpenOptions::default()).unwrap();
+        let mut w = Evt3Writer::new(Vec::new(), r.geometry().unwrap()).unwrap();
+        for e in &events {
+            w.push(e).unwrap();
+        }
+        let bytes = w.finish().unwrap();
+        let mut back = Reader::from_bytes(Path::new(name), bytes, &OpenOptions::default()).unwrap();
+        let mut again = Vec::new();
+        while back.read_batch(&mut again).unwrap() > 0 {}
+        assert_eq!(back.geometry(), r.geometry(), "{name}");
+        assert!(again == events, "{name}: events differ after EVT 3.0");
+    }
+}
+
+mod prop {
+    use super::*;
+    use neurochip::trace::writer::{CsvWriter, Evt3Writer};
+    use proptest::prelude::*;
+
+    /// Time steps (mostly small, sometimes across one or more 24-bit wraps), coordinates
+    /// and polarities inside a 64x48 sensor.
+    fn events() -> impl Strategy<Value = Vec<Event>> {
+        let step = prop_oneof![
+            8 => 0u64..3,
+            3 => 0u64..5000,
+            1 => 0u64..(1 << 26),
+        ];
+        proptest::collection::vec((step, 0u16..W, 0u16..H, 0u8..2), 0..300).prop_map(|v| {
+            let mut t = 0;
+            v.into_iter()
+                .map(|(dt, x, y, p)| {
+                    t += dt;
+                    Event { t_us: t, x, y, p }
+                })
+                .collect()
+        })
+    }
+
+    fn decode(bytes: Vec<u8>, name: &str) -> Vec<Event> {
+        let opts = OpenOptions {
+            geometry: Some(Geometry {
+                width: W,
+                height: H,
+            }),
+            ..OpenOptions::default()
+        };
+        let mut r = Reader::from_bytes(Path::new(name), bytes, &opts).unwrap();
+        let mut out = Vec::new();
+        while r.read_batch(&mut out).unwrap() > 0 {}
+        out
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(200))]
+
+        #[test]
+        fn trace_evt3_and_csv_writers_round_trip_any_ordered_stream(ev in events()) {
+            let mut w = Evt3Writer::new(Vec::new(), Geometry { width: W, height: H }).unwrap();
+            for e in &ev {
+                w.push(e).unwrap();
+            }
+            prop_assert_eq!(&decode(w.finish().unwrap(), "p.raw"), &ev);
+            let mut c = CsvWriter::new(Vec::new()).unwrap();
+            for e in &ev {
+                c.push(e).unwrap();
+            }
+            prop_assert_eq!(&decode(c.finish().unwrap(), "p.csv"), &ev);
+        }
+    }
+}
