@@ -360,6 +360,28 @@ fn check_support(chip: &ChipSpec, net: &Network, groups: &[Group], out: &mut Vec
     }
 }
 
+/// Dilated and grouped convolutions: no family here runs them.
+fn check_plain_conv(c: &crate::model::Conv2d, name: &str, out: &mut Vec<Violation>) {
+    if c.dilation != [1, 1] {
+        out.push(Violation::new(
+            "dilation",
+            Some(name),
+            Some(c.dilation[0].max(c.dilation[1]) as f64),
+            Some(1.0),
+            "dilated convolutions are not supported",
+        ));
+    }
+    if c.groups != 1 {
+        out.push(Violation::new(
+            "groups",
+            Some(name),
+            Some(c.groups as f64),
+            Some(1.0),
+            "grouped convolutions are not supported",
+        ));
+    }
+}
+
 /// Checks declared weight bits against a limit.
 fn check_weight_bits(net: &Network, g: &Group, max_bits: u32, out: &mut Vec<Violation>) {
     if let Some(w) = g.weight_layer(net) {

@@ -172,6 +172,9 @@ fn classify(
     };
     let layer = &net.layers[w];
     let name = g.name(net).to_string();
+    if let Op::Conv2d(c) = &layer.op {
+        super::check_plain_conv(c, &name, v);
+    }
     let mut push = |c: &str, need: Option<f64>, lim: Option<f64>, msg: String| {
         v.push(Violation::new(c, Some(&name), need, lim, msg));
     };
@@ -359,22 +362,6 @@ fn classify(
                     None,
                     None,
                     "CNP convolutions use `same` padding only".into(),
-                );
-            }
-            if c.dilation != [1, 1] {
-                push(
-                    "dilation",
-                    Some(c.dilation[0].max(c.dilation[1]) as f64),
-                    Some(1.0),
-                    "dilated convolutions are not supported".into(),
-                );
-            }
-            if c.groups != 1 {
-                push(
-                    "groups",
-                    Some(c.groups as f64),
-                    Some(1.0),
-                    "grouped convolutions are not supported".into(),
                 );
             }
             for pl in &pools {

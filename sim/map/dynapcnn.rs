@@ -9,7 +9,7 @@
 
 use super::{ceil_log2, check_support, check_weight_bits, skeleton, Group, Placement, Violation};
 use crate::chip::{ChipSpec, Dynapcnn};
-use crate::model::{Network, Op, Padding};
+use crate::model::{Network, Op};
 
 /// A weight layer seen as the convolution a DynapCNN core runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -224,6 +224,9 @@ fn check_rules(
     v: &mut Vec<Violation>,
 ) {
     let w = g.layers[0];
+    if let Op::Conv2d(c) = &net.layers[w].op {
+        super::check_plain_conv(c, name, v);
+    }
     let mut push = |c: &str, need: Option<f64>, lim: Option<f64>, msg: String| {
         v.push(Violation::new(c, Some(name), need, lim, msg));
     };
@@ -317,27 +320,6 @@ fn check_rules(
                 format!("padding {a} exceeds {}", d.max_padding),
             );
             break;
-        }
-    }
-    if let Op::Conv2d(c) = &net.layers[w].op {
-        if c.dilation != [1, 1] {
-            push(
-                "dilation",
-                Some(c.dilation[0].max(c.dilation[1]) as f64),
-                Some(1.0),
-                "dilated convolutions are not supported".into(),
-            );
-        }
-        if c.groups != 1 {
-            push(
-                "groups",
-                Some(c.groups as f64),
-                Some(1.0),
-                "grouped convolutions are not supported".into(),
-            );
-        }
-        if matches!(c.padding, Padding::Same) && cv.padding.iter().any(|(a, b)| a != b) {
-            // already reported as asymmetric padding
         }
     }
     let [oh, ow] = cv.out_hw;
