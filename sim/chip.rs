@@ -42,11 +42,18 @@ pub struct Mesh {
     pub cores_per_node: usize,
     /// Routing algorithm name (`xy`: dimension order, X first).
     pub routing: String,
+    /// Explicit node position `(x, y)` of each core id, where the chip file gives them
+    /// (Akida's NP slots); empty: cores fill nodes in id order, row by row.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub positions: Vec<(usize, usize)>,
 }
 
 impl Mesh {
     /// Mesh coordinates `(x, y)` of core `id`.
     pub fn coords(&self, id: usize) -> (usize, usize) {
+        if let Some(&p) = self.positions.get(id) {
+            return p;
+        }
         let node = id / self.cores_per_node;
         (node % self.columns, node / self.columns)
     }
@@ -220,8 +227,10 @@ impl NpType {
 /// One Akida NP slot.
 #[derive(Debug, Clone, Serialize)]
 pub struct Np {
-    /// NP index (mesh position = index / 4 nodes).
+    /// NP index, in the chip file's order.
     pub id: usize,
+    /// Mesh node `(x, y)` (0-based) and slot, when the chip file gives them.
+    pub node: Option<(usize, usize, usize)>,
     /// Roles this NP can take.
     pub types: Vec<NpType>,
 }

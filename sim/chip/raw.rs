@@ -123,6 +123,10 @@ struct RawDynapcnn {
 struct RawNpGroup {
     count: i64,
     types: Vec<String>,
+    /// Mesh node `[column, row]`, 1-based as the vendor's `NP.Ident` writes it.
+    node: Option<[i64; 2]>,
+    /// Slot of the group's first NP in its node; the others follow.
+    first_slot: Option<i64>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -223,6 +227,7 @@ pub(super) fn check(raw: RawChip, ck: &Checker, path: &Path) -> Result<ChipSpec,
         rows: ck.range("mesh.rows", raw.mesh.rows, 1, 1 << 16)? as usize,
         cores_per_node: ck.range("mesh.cores_per_node", raw.mesh.cores_per_node, 1, 1 << 10)?
             as usize,
+        positions: Vec::new(),
         routing: match raw.mesh.routing.as_str() {
             "xy" => "xy".to_string(),
             other => {
@@ -373,6 +378,26 @@ pub(super) fn check(raw: RawChip, ck: &Checker, path: &Path) -> Result<ChipSpec,
         energy,
         family,
     };
+    let mut spec = spec;
+    if let Family::Akida(a) = &spec.family {
+        if a.nps.iter().all(|n| n.node.is_some()) {
+            let mut positions = Vec::with_capacity(a.nps.len());
+            for n in &a.nps {
+                let (x, y, slot) = n.node.unwrap_or_default();
+                if x >= spec.mesh.columns || y >= spec.mesh.rows || slot >= spec.mesh.cores_per_node
+                {
+                    return Err(ck.err(
+                        "akida.nps",
+                        format!("NP {} at node ({}, {}) slot {slot} lies outside the {}x{} mesh of {} slots per node", n.id, x + 1, y + 1, spec.mesh.columns, spec.mesh.rows, spec.mesh.cores_per_node),
+                    ));
+                }
+                positions.push((x, y));
+            }
+            spec.mesh.positions = positions;
+        } else if a.nps.iter().any(|n| n.node.is_some()) {
+            return Err(ck.err("akida.nps", "give a node for every NP group or for none"));
+        }
+    }
     let nodes = spec.mesh.columns * spec.mesh.rows * spec.mesh.cores_per_node;
     if spec.core_count() > nodes {
         return Err(ck.err(
@@ -486,9 +511,40 @@ fn check_akida(ck: &Checker, a: RawAkida) -> Result<Akida, ConfigError> {
                 "an NP needs at least one type",
             ));
         }
-        for _ in 0..count {
+        let node = match grp.node {
+            None => None,
+            Some([c, r]) => {
+                let k = format!("akida.nps[{g}].node");
+                Some((
+                    ck.range(k.clone(), c, 1, 1 << 16)? as usize - 1,
+                    ck.range(k, r, 1, 1 << 16)? as usize - 1,
+                ))
+            }
+        };
+        let first = ck.range(
+            format!("akida.nps[{g}].first_slot"),
+            grp.first_slot.unwrap_or(0),
+            0,
+            1 << 10,
+        )? as usize;
+        for i in 0..count {
+            let at = node.map(|(x, y)| (x, y, first + i));
+            if let Some(p) = at {
+                if nps.iter().any(|n: &Np| n.node == Some(p)) {
+                    return Err(ck.err(
+                        format!("akida.nps[{g}]"),
+                        format!(
+                            "node ({}, {}) slot {} is given twice",
+                            p.0 + 1,
+                            p.1 + 1,
+                            p.2
+                        ),
+                    ));
+                }
+            }
             nps.push(Np {
                 id: nps.len(),
+                node: at,
                 types: types.clone(),
             });
         }

@@ -115,6 +115,7 @@ mod tests {
             rows: 4,
             cores_per_node: 1,
             routing: "xy".into(),
+            positions: vec![],
         };
         MeshModel::new(&spec, 10, 30)
     }

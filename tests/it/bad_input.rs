@@ -335,3 +335,43 @@ fn bad_nir_files_exit_2() {
     assert_eq!(r.code, 2);
     assert!(r.stderr.contains("cut.nir"), "{}", r.stderr);
 }
+
+#[test]
+fn akida_np_nodes_must_lie_on_the_mesh_once() {
+    let text = std::fs::read_to_string(root().join("chips/akd1000.toml")).unwrap();
+    let dup = text.replacen(
+        "node = [1, 4], first_slot = 0",
+        "node = [1, 3], first_slot = 0",
+        1,
+    );
+    let d = tempdir("np-dup");
+    let p = write(&d, "chip.toml", &dup);
+    let r = neurochip(&[
+        "map",
+        "--chip",
+        p.to_str().unwrap(),
+        "--model",
+        "models/ball-akida.toml",
+    ]);
+    assert_eq!(r.code, 2);
+    assert!(r.stderr.contains("given twice"), "{}", r.stderr);
+    let off = text.replacen(
+        "node = [5, 5], first_slot = 1",
+        "node = [6, 5], first_slot = 1",
+        1,
+    );
+    let p = write(&d, "chip.toml", &off);
+    let r = neurochip(&[
+        "map",
+        "--chip",
+        p.to_str().unwrap(),
+        "--model",
+        "models/ball-akida.toml",
+    ]);
+    assert_eq!(r.code, 2);
+    assert!(r.stderr.contains("outside"), "{}", r.stderr);
+    // The shipped layout: NP 0 is slot 0 of the vendor's node (1, 3).
+    let chip = neurochip::chip::load("akd1000").unwrap();
+    assert_eq!(chip.mesh.coords(0), (0, 2));
+    assert_eq!(chip.mesh.hops(0, 4), 1);
+}
