@@ -224,7 +224,6 @@ pub fn load_inputs(
         }
     }
     framer.finish(&mut on_frame);
-    drop(on_frame);
     if let Some(e) = failed {
         return Err(e);
     }
