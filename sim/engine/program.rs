@@ -28,6 +28,9 @@ pub(crate) enum Geo {
         pw: usize,
         oh: usize,
         ow: usize,
+        /// Per residue `r` of `kx mod sw`: where its taps start in a row of [`PLayer::wspan`]
+        /// and its largest `kx`.
+        res: Vec<(usize, usize)>,
     },
     /// Weight column of each C-order input position.
     Linear { col: Vec<u32> },
@@ -42,11 +45,18 @@ pub(crate) struct PLayer {
     pub p: usize,
     /// Conv `[c][ky][kx][f]`, linear `[j][f]`.
     pub wt: Vec<i32>,
+    /// Conv: `wt` with each kernel row regrouped by `kx mod sw`, largest `kx` first, so that
+    /// the taps one input event meets along an output row are contiguous, in output order
+    /// (see [`Self::for_spans`]). Empty for linear layers, whose spans read `wt`.
+    pub wspan: Vec<i32>,
     pub slots: Vec<Slot>,
     /// One slot holding every neuron.
     pub full: bool,
     /// Per slot, per output position: the channel range it holds (multi-slot layers).
     pub franges: Vec<Vec<(u32, u32)>>,
+    /// Per slot, `P + 1` prefix sums over positions of the channels it holds (multi-slot
+    /// layers): the neurons of a run of positions in one subtraction.
+    pub fcum: Vec<u32>,
 }
 
 impl PLayer {
@@ -78,7 +88,9 @@ impl PLayer {
                         }
                     }
                 }
+                let res = span_residues(kw, sw);
                 let geo = Geo::Conv {
+                    res,
                     h: hw.in_shape.h,
                     w: hw.in_shape.w,
                     kh,
@@ -142,14 +154,17 @@ impl PLayer {
             }
         }
         let full = slots.len() == 1 && slots[0].lo == 0 && slots[0].hi == n;
+        let wspan = span_weights(&geo, &wt, f);
         let mut pl = PLayer {
             geo,
             f,
             p,
             wt,
+            wspan,
             slots,
             full,
             franges: Vec::new(),
+            fcum: Vec::new(),
         };
         if !full {
             pl.franges = pl
@@ -164,6 +179,14 @@ impl PLayer {
                         .collect()
                 })
                 .collect();
+            for fr in &pl.franges {
+                let mut sum = 0;
+                pl.fcum.push(0);
+                for &(a, b) in fr {
+                    sum += b - a;
+                    pl.fcum.push(sum);
+                }
+            }
         }
         Ok(pl)
     }
@@ -176,6 +199,16 @@ impl PLayer {
         }
         let (a, b) = self.franges[s][pos];
         (a as usize, b as usize)
+    }
+
+    /// Neurons slot number `s` holds at positions `pos .. pos + n` (all channels).
+    #[inline]
+    pub fn reach(&self, s: usize, pos: usize, n: usize) -> usize {
+        if self.full {
+            return n * self.f;
+        }
+        let cum = &self.fcum[s * (self.p + 1)..];
+        (cum[pos + n] - cum[pos]) as usize
     }
 
     fn frange_calc(&self, s: &Slot, pos: usize) -> (usize, usize) {
@@ -222,6 +255,7 @@ impl PLayer {
                 pw,
                 oh,
                 ow,
+                ..
             } => {
                 let hw = h * w;
                 let (c, y, x) = (idx / hw, (idx % hw) / w, idx % w);
@@ -242,6 +276,169 @@ impl PLayer {
                 }
             }
             Geo::Linear { col } => visit(0, col[idx] as usize * self.f),
+        }
+    }
+
+    /// The weights [`Self::for_spans`] offsets point into.
+    #[inline]
+    pub fn span_weights(&self) -> &[i32] {
+        match self.geo {
+            Geo::Conv { .. } => &self.wspan,
+            Geo::Linear { .. } => &self.wt,
+        }
+    }
+
+    /// [`Self::for_targets`] with the reached positions of one output row merged: calls
+    /// `visit(first position, positions, weight offset)` where the positions are consecutive
+    /// and their `positions x f` weights start at the offset in [`Self::span_weights`]. Same
+    /// positions and weights, in the same order, as `for_targets`; a few long rows instead of
+    /// many rows of `f`.
+    #[inline]
+    pub fn for_spans(&self, idx: usize, mut visit: impl FnMut(usize, usize, usize)) {
+        match &self.geo {
+            Geo::Conv {
+                h,
+                w,
+                kh,
+                kw,
+                sh,
+                sw,
+                ph,
+                pw,
+                oh,
+                ow,
+                res,
+            } => {
+                let hw = h * w;
+                let (c, y, x) = (idx / hw, (idx % hw) / w, idx % w);
+                let (t, u) = (y + ph, x + pw);
+                let oy_lo = (t + 1).saturating_sub(*kh).div_ceil(*sh);
+                let oy_hi = (t / sh + 1).min(*oh);
+                let ox_lo = (u + 1).saturating_sub(*kw).div_ceil(*sw);
+                let ox_hi = (u / sw + 1).min(*ow);
+                if ox_lo >= ox_hi {
+                    return;
+                }
+                // The first position meets the largest tap `kx0`; each next one the tap `sw`
+                // smaller, which is the next one in its residue group of `wspan`.
+                let kx0 = u - ox_lo * sw;
+                let (start, last) = res[kx0 % sw];
+                let col = start + (last - kx0) / sw;
+                let n = ox_hi - ox_lo;
+                for oy in oy_lo..oy_hi {
+                    let ky = t - oy * sh;
+                    visit(oy * ow + ox_lo, n, ((c * kh + ky) * kw + col) * self.f);
+                }
+            }
+            Geo::Linear { col } => visit(0, 1, col[idx] as usize * self.f),
+        }
+    }
+}
+
+/// Per residue `r < sw` of `kx mod sw`: `(first column in a regrouped kernel row, largest kx)`
+/// (taps `kx = r, r + sw, ... < kw`; a residue without taps is never looked up).
+fn span_residues(kw: usize, sw: usize) -> Vec<(usize, usize)> {
+    let mut start = 0;
+    (0..sw)
+        .map(|r| {
+            let m = if r < kw { (kw - 1 - r) / sw + 1 } else { 0 };
+            let e = (start, r + sw * m.saturating_sub(1));
+            start += m;
+            e
+        })
+        .collect()
+}
+
+/// Conv: `wt` regrouped for [`PLayer::for_spans`]; linear: empty.
+fn span_weights(geo: &Geo, wt: &[i32], f: usize) -> Vec<i32> {
+    let Geo::Conv { kw, sw, res, .. } = geo else {
+        return Vec::new();
+    };
+    let mut out = vec![0; wt.len()];
+    for (krow, orow) in wt.chunks_exact(kw * f).zip(out.chunks_exact_mut(kw * f)) {
+        for &(start, last) in res.iter().filter(|&&(_, last)| last < *kw) {
+            let taps = (0..=last).rev().step_by(*sw);
+            for (j, kx) in taps.enumerate() {
+                orow[(start + j) * f..(start + j + 1) * f]
+                    .copy_from_slice(&krow[kx * f..(kx + 1) * f]);
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A conv layer of random weights with every geometry field set.
+    #[allow(clippy::too_many_arguments)]
+    fn conv(
+        cin: usize,
+        (h, w): (usize, usize),
+        (kh, kw): (usize, usize),
+        (sh, sw): (usize, usize),
+        (ph, pw): (usize, usize),
+        f: usize,
+    ) -> PLayer {
+        let (oh, ow) = ((h + 2 * ph - kh) / sh + 1, (w + 2 * pw - kw) / sw + 1);
+        let wt: Vec<i32> = (0..cin * kh * kw * f)
+            .map(|i| (i as i32 * 37 % 101) - 50)
+            .collect();
+        let geo = Geo::Conv {
+            h,
+            w,
+            kh,
+            kw,
+            sh,
+            sw,
+            ph,
+            pw,
+            oh,
+            ow,
+            res: span_residues(kw, sw),
+        };
+        let wspan = span_weights(&geo, &wt, f);
+        PLayer {
+            geo,
+            f,
+            p: oh * ow,
+            wt,
+            wspan,
+            slots: Vec::new(),
+            full: true,
+            franges: Vec::new(),
+            fcum: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn spans_visit_the_targets_in_order() {
+        let cases = [
+            ((5, 5), (2, 2), (0, 0)),
+            ((3, 3), (1, 1), (0, 0)),
+            ((3, 2), (1, 2), (1, 1)),
+            ((4, 5), (3, 3), (2, 1)),
+            ((2, 2), (3, 3), (0, 0)),
+            ((1, 4), (1, 4), (0, 3)),
+            ((1, 1), (1, 1), (0, 0)),
+        ];
+        for (k, s, pad) in cases {
+            let pl = conv(2, (11, 9), k, s, pad, 3);
+            for idx in 0..2 * 11 * 9 {
+                let mut want = Vec::new();
+                pl.for_targets(idx, |pos, wb| {
+                    want.push((pos, pl.wt[wb..wb + pl.f].to_vec()));
+                });
+                let mut got = Vec::new();
+                pl.for_spans(idx, |pos, n, wb| {
+                    let ws = &pl.span_weights()[wb..wb + n * pl.f];
+                    for (i, wr) in ws.chunks(pl.f).enumerate() {
+                        got.push((pos + i, wr.to_vec()));
+                    }
+                });
+                assert_eq!(got, want, "k {k:?} s {s:?} pad {pad:?} idx {idx}");
+            }
         }
     }
 }

@@ -2,10 +2,12 @@
 
 use super::core::{CoreServer, Counts};
 use super::mesh::MeshModel;
+use super::program::PLayer;
 use super::queue::{Phase, Ps, Queue};
 use super::{Engine, Frame, FrameResult, Mode};
 use crate::dense::LayerTrace;
-use crate::neuron::{dynapcnn, loihi, Arith, HwLayer, HwNeuron};
+use crate::neuron::dynapcnn::{self, IfParams};
+use crate::neuron::{loihi, Arith, HwLayer, HwNeuron};
 use crate::report::{CoreStat, FrameStats, LayerStat, LinkStat};
 
 /// Largest DynapCNN input count per pixel and frame: more is surely a unit error, and would
@@ -83,6 +85,46 @@ fn post_targets(hw: &HwLayer, f: usize, pos: usize, mut visit: impl FnMut(usize)
             }
         }
     }
+}
+
+/// One event of the chip rule at input position `idx`: every neuron of slot `s` it reaches
+/// integrates it, and the ones that fire go to `spk` as `(channel, position)` in target order.
+/// Returns the synaptic operations.
+fn chip_integrate(
+    p: &PLayer,
+    s: usize,
+    v: &mut [i32],
+    idx: usize,
+    params: &IfParams,
+    tg: &mut Vec<(u32, u32)>,
+    spk: &mut Vec<(u32, u32)>,
+) -> usize {
+    let f = p.f;
+    let mut syn = 0;
+    if p.full {
+        // Whole output rows: one long run of neurons per reached row (see `for_spans`).
+        let ws = p.span_weights();
+        p.for_spans(idx, |pos, n, wb| {
+            let len = n * f;
+            let row = &mut v[pos * f..pos * f + len];
+            dynapcnn::event_row(row, &ws[wb..wb + len], params, |i| {
+                spk.push(((i % f) as u32, (pos + i / f) as u32))
+            });
+            syn += len;
+        });
+        return syn;
+    }
+    p.targets_into(idx, tg);
+    for &(pos, wb) in tg.iter() {
+        let (pos, wb) = (pos as usize, wb as usize);
+        let (f0, f1) = p.frange(s, pos);
+        let row = &mut v[pos * f + f0..pos * f + f1];
+        dynapcnn::event_row(row, &p.wt[wb + f0..wb + f1], params, |o| {
+            spk.push(((f0 + o) as u32, pos as u32))
+        });
+        syn += f1 - f0;
+    }
+    syn
 }
 
 impl<'a> Sim<'a> {
@@ -324,7 +366,6 @@ impl<'a> Sim<'a> {
         let f = p.f;
         let counts = eng.hw.arith == Arith::Dynapcnn;
         let mut syn = 0u64;
-        let full = p.full;
         for &(idx, val) in events {
             let mult = if counts { val.max(0) as u64 } else { 1 };
             let mut reach = 0usize;
@@ -332,9 +373,11 @@ impl<'a> Sim<'a> {
                 // The arithmetic does not depend on placement: the first core's copy of the
                 // event updates whole rows; every core (this one included) counts its own
                 // neurons for its synops and service time.
-                p.for_targets(idx as usize, |pos, wb| {
-                    let row = &mut acc[pos * f..pos * f + f];
-                    let w = &p.wt[wb..wb + f];
+                let ws = p.span_weights();
+                p.for_spans(idx as usize, |pos, n, wb| {
+                    let len = n * f;
+                    let row = &mut acc[pos * f..pos * f + len];
+                    let w = &ws[wb..wb + len];
                     if val == 1 {
                         for (a, &x) in row.iter_mut().zip(w) {
                             *a = a.wrapping_add(x);
@@ -344,18 +387,10 @@ impl<'a> Sim<'a> {
                             *a = a.wrapping_add(x.wrapping_mul(val));
                         }
                     }
-                    if full {
-                        reach += f;
-                    } else {
-                        let (f0, f1) = p.frange(s, pos);
-                        reach += f1 - f0;
-                    }
+                    reach += p.reach(s, pos, n);
                 });
             } else {
-                p.for_targets(idx as usize, |pos, _| {
-                    let (f0, f1) = p.frange(s, pos);
-                    reach += f1 - f0;
-                });
+                p.for_spans(idx as usize, |pos, n, _| reach += p.reach(s, pos, n));
             }
             syn += reach as u64 * mult;
         }
@@ -397,18 +432,7 @@ impl<'a> Sim<'a> {
             for _ in 0..val.max(0) {
                 spk.clear();
                 let st = &mut self.ls[l];
-                let v = &mut st.v;
-                let mut syn = 0usize;
-                p.targets_into(idx as usize, &mut tg);
-                for &(pos, wb) in &tg {
-                    let (pos, wb) = (pos as usize, wb as usize);
-                    let (f0, f1) = p.frange(s, pos);
-                    let row = &mut v[pos * f + f0..pos * f + f1];
-                    dynapcnn::event_row(row, &p.wt[wb + f0..wb + f1], &params, |o| {
-                        spk.push(((f0 + o) as u32, pos as u32))
-                    });
-                    syn += f1 - f0;
-                }
+                let syn = chip_integrate(p, s, &mut st.v, idx as usize, &params, &mut tg, &mut spk);
                 out.clear();
                 for &(o, pos) in &spk {
                     st.spikes[pos as usize * f + o as usize] += 1;

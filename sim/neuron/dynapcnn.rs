@@ -171,10 +171,15 @@ pub fn event(v: &mut i32, w: i32, p: &IfParams) -> bool {
 /// so a row is first checked for any crossing and, without one, updated branch-free.
 #[inline]
 pub fn event_row(v: &mut [i32], w: &[i32], p: &IfParams, mut spike: impl FnMut(usize)) {
+    // `x + w >= thr` is `thr - 1 - x - w < 0`: OR the differences and test the sign, an
+    // integer reduction that vectorises (a `bool` fold does not). A 16-bit state plus an
+    // 8-bit weight stays within +-2^20, so a threshold clamped there decides the same.
+    let below = p.threshold.clamp(-(1 << 20), 1 << 20) - 1;
     let any = v
         .iter()
         .zip(w)
-        .fold(false, |a, (&x, &wi)| a | (x + wi >= p.threshold));
+        .fold(0i32, |a, (&x, &wi)| a | (below - x - wi))
+        < 0;
     if !any {
         for (x, &wi) in v.iter_mut().zip(w) {
             *x = (*x + wi).clamp(p.min_v, STATE_MAX);
