@@ -87,6 +87,27 @@ fn post_targets(hw: &HwLayer, f: usize, pos: usize, mut visit: impl FnMut(usize)
     }
 }
 
+/// `row += scale(w)` (wrapping), element by element.
+///
+/// In blocks of [`ADD_BLOCK`] whose sums are all computed before any is stored: the compiler
+/// cannot see that the accumulator and the weights never overlap through the closures around
+/// this loop, and a plain loop stays scalar.
+#[inline]
+fn add_row(row: &mut [i32], w: &[i32], scale: impl Fn(i32) -> i32) {
+    let mut rc = row.chunks_exact_mut(ADD_BLOCK);
+    let mut wc = w.chunks_exact(ADD_BLOCK);
+    for (a, x) in (&mut rc).zip(&mut wc) {
+        let sum: [i32; ADD_BLOCK] = std::array::from_fn(|k| a[k].wrapping_add(scale(x[k])));
+        a.copy_from_slice(&sum);
+    }
+    for (a, &x) in rc.into_remainder().iter_mut().zip(wc.remainder()) {
+        *a = a.wrapping_add(scale(x));
+    }
+}
+
+/// Neurons per block of [`add_row`]: two SSE vectors.
+const ADD_BLOCK: usize = 8;
+
 /// One event of the chip rule at input position `idx`: every neuron of slot `s` it reaches
 /// integrates it, and the ones that fire go to `spk` as `(channel, position)` in target order.
 /// Returns the synaptic operations.
@@ -379,13 +400,9 @@ impl<'a> Sim<'a> {
                     let row = &mut acc[pos * f..pos * f + len];
                     let w = &ws[wb..wb + len];
                     if val == 1 {
-                        for (a, &x) in row.iter_mut().zip(w) {
-                            *a = a.wrapping_add(x);
-                        }
+                        add_row(row, w, |x| x);
                     } else {
-                        for (a, &x) in row.iter_mut().zip(w) {
-                            *a = a.wrapping_add(x.wrapping_mul(val));
-                        }
+                        add_row(row, w, |x| x.wrapping_mul(val));
                     }
                     reach += p.reach(s, pos, n);
                 });
