@@ -270,6 +270,41 @@ pub struct Engine {
     cores: Vec<usize>,
     model_seed: Option<u64>,
     warnings: Vec<String>,
+    scratch: ScratchPool,
+}
+
+/// Run buffers kept between [`Engine::simulate`] calls: one per run in flight (a run takes one
+/// and gives it back), so parallel runs never share one. Buffers are reset before use: results
+/// do not depend on which run had them before.
+#[derive(Default)]
+struct ScratchPool(std::sync::Mutex<Vec<sim::Scratch>>);
+
+impl ScratchPool {
+    fn take(&self) -> sim::Scratch {
+        self.lock().pop().unwrap_or_default()
+    }
+
+    fn give(&self, s: sim::Scratch) {
+        self.lock().push(s);
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, Vec<sim::Scratch>> {
+        // A run that panicked left nothing half-written in the pool: carry on.
+        self.0.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+/// A clone starts with no buffers of its own.
+impl Clone for ScratchPool {
+    fn clone(&self) -> Self {
+        ScratchPool::default()
+    }
+}
+
+impl std::fmt::Debug for ScratchPool {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("ScratchPool")
+    }
 }
 
 impl Engine {
@@ -386,6 +421,7 @@ impl Engine {
             cores,
             model_seed: net.seed,
             warnings,
+            scratch: ScratchPool::default(),
         })
     }
 
@@ -413,7 +449,10 @@ impl Engine {
                 frame.shape, self.hw.input
             )));
         }
-        Ok(sim::Sim::new(self, traces).run(frame))
+        let scratch = self.scratch.take();
+        let (result, scratch) = sim::Sim::new(self, traces, scratch).run(frame);
+        self.scratch.give(scratch);
+        Ok(result)
     }
 
     /// Runs every frame as an independent inference (in parallel over frames, reduced in

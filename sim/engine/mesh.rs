@@ -55,6 +55,12 @@ impl MeshModel {
         }
     }
 
+    /// Idle links and zero counts again, as [`Self::new`] left them.
+    pub fn reset(&mut self) {
+        self.busy_until.fill(0);
+        self.counts.fill(LinkCounts::default());
+    }
+
     /// Sends `packets` back-to-back packets from core `from` to core `to`, leaving at
     /// `depart`. X first, then Y; each link forwards the burst store-and-forward and is
     /// busy for `packets x hop time`, so a later burst on the same link waits.

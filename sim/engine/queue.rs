@@ -86,6 +86,12 @@ impl<T> Queue<T> {
         self.heap.pop().map(|e| (e.time, e.phase, e.item))
     }
 
+    /// Drops every pending event and restarts the insertion count (keeps the allocation).
+    pub fn clear(&mut self) {
+        self.heap.clear();
+        self.seq = 0;
+    }
+
     /// Number of pending events.
     pub fn len(&self) -> usize {
         self.heap.len()

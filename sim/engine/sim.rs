@@ -52,6 +52,54 @@ struct LayerState {
     slot_busy: Vec<Ps>,
 }
 
+/// `v` as `vec![T::default(); n]`, in its own allocation.
+fn zeroed<T: Clone + Default>(v: &mut Vec<T>, n: usize) {
+    v.clear();
+    v.resize(n, T::default());
+}
+
+impl LayerState {
+    /// At rest, sized for layer `hw` (program `p`) of `eng`; unused buffers empty.
+    fn reset(&mut self, eng: &Engine, hw: &HwLayer, p: &PLayer) {
+        let (arith, chip) = (eng.hw.arith, eng.mode == Mode::Chip);
+        let n = hw.neurons();
+        let on = |on: bool| if on { n } else { 0 };
+        let pooled = if hw.pool.is_some() && arith == Arith::Dynapcnn && !chip {
+            hw.post_shape.len()
+        } else {
+            0
+        };
+        zeroed(&mut self.acc, on(!chip));
+        zeroed(&mut self.acc_next, on(eng.mode == Mode::Stepped));
+        zeroed(&mut self.v, on(arith != Arith::Akida));
+        zeroed(&mut self.u, on(arith == Arith::Loihi));
+        zeroed(&mut self.pot, on(arith == Arith::Akida));
+        zeroed(&mut self.spikes, on(arith != Arith::Akida));
+        zeroed(&mut self.out_sum, hw.post_shape.len());
+        zeroed(&mut self.pooled, pooled);
+        zeroed(&mut self.pooled_slot, pooled);
+        zeroed(&mut self.slot_counts, p.slots.len());
+        zeroed(&mut self.slot_busy, p.slots.len());
+        self.sources_left = 0;
+        self.pending = 0;
+        self.fired = false;
+    }
+}
+
+/// The buffers of a run, handed from one run of an engine to the next so that a frame does
+/// not allocate its state, queue and scratch vectors again.
+#[derive(Default)]
+pub(super) struct Scratch {
+    q: Queue<Ev>,
+    cores: Vec<CoreServer>,
+    mesh: Option<MeshModel>,
+    ls: Vec<LayerState>,
+    spk: Vec<(u32, u32)>,
+    out: Vec<(u32, i32, u32)>,
+    pool: Vec<Vec<Msg>>,
+    tg: Vec<(u32, u32)>,
+}
+
 pub(super) struct Sim<'a> {
     eng: &'a Engine,
     q: Queue<Ev>,
@@ -149,61 +197,44 @@ fn chip_integrate(
 }
 
 impl<'a> Sim<'a> {
-    pub fn new(eng: &'a Engine, traces: bool) -> Sim<'a> {
-        let arith = eng.hw.arith;
-        let ls = eng
-            .hw
-            .layers
-            .iter()
-            .zip(&eng.prog)
-            .map(|(hw, p)| {
-                let n = hw.neurons();
-                let z = |on: bool| if on { vec![0; n] } else { Vec::new() };
-                let chip = eng.mode == Mode::Chip;
-                LayerState {
-                    acc: z(!chip),
-                    acc_next: z(eng.mode == Mode::Stepped),
-                    v: z(arith != Arith::Akida),
-                    u: z(arith == Arith::Loihi),
-                    pot: if arith == Arith::Akida {
-                        vec![0; n]
-                    } else {
-                        Vec::new()
-                    },
-                    spikes: if arith != Arith::Akida {
-                        vec![0; n]
-                    } else {
-                        Vec::new()
-                    },
-                    out_sum: vec![0; hw.post_shape.len()],
-                    pooled: if hw.pool.is_some() && arith == Arith::Dynapcnn && !chip {
-                        vec![0; hw.post_shape.len()]
-                    } else {
-                        Vec::new()
-                    },
-                    pooled_slot: if hw.pool.is_some() && arith == Arith::Dynapcnn && !chip {
-                        vec![0; hw.post_shape.len()]
-                    } else {
-                        Vec::new()
-                    },
-                    slot_counts: vec![Counts::default(); p.slots.len()],
-                    slot_busy: vec![0; p.slots.len()],
-                    ..LayerState::default()
-                }
-            })
-            .collect();
+    /// A run of `eng` at rest, in the buffers of `scratch` (from an earlier run of the same
+    /// engine, or new): every one is reset to what a fresh one would hold.
+    pub fn new(eng: &'a Engine, traces: bool, scratch: Scratch) -> Sim<'a> {
+        let Scratch {
+            mut q,
+            mut cores,
+            mesh,
+            mut ls,
+            spk,
+            out,
+            pool,
+            tg,
+        } = scratch;
+        q.clear();
+        zeroed(&mut cores, eng.chip.core_count());
+        let mesh = match mesh {
+            Some(mut m) => {
+                m.reset();
+                m
+            }
+            None => eng.mesh.clone(),
+        };
+        ls.resize_with(eng.prog.len(), LayerState::default);
+        for ((st, hw), p) in ls.iter_mut().zip(&eng.hw.layers).zip(&eng.prog) {
+            st.reset(eng, hw, p);
+        }
         Sim {
             eng,
-            q: Queue::new(),
-            cores: vec![CoreServer::default(); eng.chip.core_count()],
-            mesh: eng.mesh.clone(),
+            q,
+            cores,
+            mesh,
             ls,
             input_events: 0,
             traces,
-            spk: Vec::new(),
-            out: Vec::new(),
-            pool: Vec::new(),
-            tg: Vec::new(),
+            spk,
+            out,
+            pool,
+            tg,
         }
     }
 
@@ -220,7 +251,7 @@ impl<'a> Sim<'a> {
         }
     }
 
-    pub fn run(mut self, frame: &Frame) -> FrameResult {
+    pub fn run(mut self, frame: &Frame) -> (FrameResult, Scratch) {
         let arith = self.eng.hw.arith;
         let input: Vec<Msg> = frame
             .data
@@ -692,7 +723,7 @@ impl<'a> Sim<'a> {
         }
     }
 
-    fn finish(self, latency: Ps, barriers: u64) -> FrameResult {
+    fn finish(self, latency: Ps, barriers: u64) -> (FrameResult, Scratch) {
         let eng = self.eng;
         let mut layers = Vec::with_capacity(eng.prog.len());
         let mut cores: Vec<CoreStat> = eng
@@ -782,7 +813,7 @@ impl<'a> Sim<'a> {
         } else {
             Vec::new()
         };
-        FrameResult {
+        let result = FrameResult {
             stats: FrameStats {
                 latency_ps: latency,
                 steps: eng.steps,
@@ -795,6 +826,17 @@ impl<'a> Sim<'a> {
                 warnings: Vec::new(),
             },
             traces,
-        }
+        };
+        let scratch = Scratch {
+            q: self.q,
+            cores: self.cores,
+            mesh: Some(self.mesh),
+            ls: self.ls,
+            spk: self.spk,
+            out: self.out,
+            pool: self.pool,
+            tg: self.tg,
+        };
+        (result, scratch)
     }
 }
