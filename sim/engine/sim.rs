@@ -135,6 +135,27 @@ fn post_targets(hw: &HwLayer, f: usize, pos: usize, mut visit: impl FnMut(usize)
     }
 }
 
+/// The non-zero elements of a frame as `(index, value)` events, values as `arith` reads them.
+fn input_events(arith: Arith, data: &[u32]) -> Vec<Msg> {
+    let value = |v: u32| match arith {
+        Arith::Dynapcnn => v.min(MAX_COUNT) as i32,
+        Arith::Loihi => 1,
+        Arith::Akida => v.min(255) as i32,
+    };
+    // Frames are sparse: skip all-zero blocks on one vectorised test.
+    const BLOCK: usize = 32;
+    let mut out = Vec::new();
+    for (b, blk) in data.chunks(BLOCK).enumerate() {
+        if blk.iter().fold(0, |a, &v| a | v) == 0 {
+            continue;
+        }
+        for (i, &v) in blk.iter().enumerate().filter(|(_, &v)| v != 0) {
+            out.push(((b * BLOCK + i) as u32, value(v)));
+        }
+    }
+    out
+}
+
 /// `row += scale(w)` (wrapping), element by element.
 ///
 /// In blocks of [`ADD_BLOCK`] whose sums are all computed before any is stored: the compiler
@@ -252,21 +273,7 @@ impl<'a> Sim<'a> {
     }
 
     pub fn run(mut self, frame: &Frame) -> (FrameResult, Scratch) {
-        let arith = self.eng.hw.arith;
-        let input: Vec<Msg> = frame
-            .data
-            .iter()
-            .enumerate()
-            .filter(|(_, &v)| v != 0)
-            .map(|(i, &v)| {
-                let val = match arith {
-                    Arith::Dynapcnn => v.min(MAX_COUNT) as i32,
-                    Arith::Loihi => 1,
-                    Arith::Akida => v.min(255) as i32,
-                };
-                (i as u32, val)
-            })
-            .collect();
+        let input = input_events(self.eng.hw.arith, &frame.data);
         let mut now: Ps = 0;
         let mut barriers = 0;
         for _ in 0..self.eng.steps {
