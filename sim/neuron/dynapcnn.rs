@@ -174,15 +174,27 @@ pub fn event_row(v: &mut [i32], w: &[i32], p: &IfParams, mut spike: impl FnMut(u
     // `x + w >= thr` is `thr - 1 - x - w < 0`: OR the differences and test the sign, an
     // integer reduction that vectorises (a `bool` fold does not). A 16-bit state plus an
     // 8-bit weight stays within +-2^20, so a threshold clamped there decides the same.
+    // Rows are runs of `F` channels, often 4: both passes go in blocks of 4 (one vector each),
+    // which the compiler's 8-wide loops would leave to scalar code.
     let below = p.threshold.clamp(-(1 << 20), 1 << 20) - 1;
-    let any = v
-        .iter()
-        .zip(w)
-        .fold(0i32, |a, (&x, &wi)| a | (below - x - wi))
-        < 0;
-    if !any {
-        for (x, &wi) in v.iter_mut().zip(w) {
-            *x = (*x + wi).clamp(p.min_v, STATE_MAX);
+    let (vb, wb) = (v.chunks_exact(4), w.chunks_exact(4));
+    let tail = vb.remainder().iter().zip(wb.remainder());
+    let mut or = [tail.fold(0i32, |a, (&x, &wi)| a | (below - x - wi)); 4];
+    for (x, wi) in vb.zip(wb) {
+        for k in 0..4 {
+            or[k] |= below - x[k] - wi[k];
+        }
+    }
+    if (or[0] | or[1] | or[2] | or[3]) >= 0 {
+        let rest = |x: i32, wi: i32| (x + wi).clamp(p.min_v, STATE_MAX);
+        let mut vb = v.chunks_exact_mut(4);
+        let mut wb = w.chunks_exact(4);
+        for (x, wi) in (&mut vb).zip(&mut wb) {
+            let y: [i32; 4] = std::array::from_fn(|k| rest(x[k], wi[k]));
+            x.copy_from_slice(&y);
+        }
+        for (x, &wi) in vb.into_remainder().iter_mut().zip(wb.remainder()) {
+            *x = rest(*x, wi);
         }
         return;
     }
