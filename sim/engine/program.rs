@@ -57,6 +57,10 @@ pub(crate) struct PLayer {
     /// Per slot, `P + 1` prefix sums over positions of the channels it holds (multi-slot
     /// layers): the neurons of a run of positions in one subtraction.
     pub fcum: Vec<u32>,
+    /// Conv: per input position (C order), the output rows an event there reaches.
+    pub rf: Vec<Rf>,
+    /// Conv: weight offset from one reached output row to the next, `sh * kw * f`.
+    pub rf_step: usize,
 }
 
 impl PLayer {
@@ -165,7 +169,10 @@ impl PLayer {
             full,
             franges: Vec::new(),
             fcum: Vec::new(),
+            rf: Vec::new(),
+            rf_step: 0,
         };
+        pl.set_receptive_fields(hw.in_shape.len());
         if !full {
             pl.franges = pl
                 .slots
@@ -279,6 +286,14 @@ impl PLayer {
         }
     }
 
+    /// Tabulates [`Self::rf`] for `nin` input positions.
+    fn set_receptive_fields(&mut self, nin: usize) {
+        if let Geo::Conv { sh, kw, .. } = self.geo {
+            self.rf_step = sh * kw * self.f;
+        }
+        self.rf = receptive_fields(self, nin);
+    }
+
     /// The weights [`Self::for_spans`] offsets point into.
     #[inline]
     pub fn span_weights(&self) -> &[i32] {
@@ -292,9 +307,27 @@ impl PLayer {
     /// `visit(first position, positions, weight offset)` where the positions are consecutive
     /// and their `positions x f` weights start at the offset in [`Self::span_weights`]. Same
     /// positions and weights, in the same order, as `for_targets`; a few long rows instead of
-    /// many rows of `f`.
+    /// many rows of `f`, and no divisions (convolutions read [`Self::rf`]).
     #[inline]
     pub fn for_spans(&self, idx: usize, mut visit: impl FnMut(usize, usize, usize)) {
+        match &self.geo {
+            Geo::Conv { ow, .. } => {
+                let r = self.rf[idx];
+                let (mut pos, mut wb) = (r.pos as usize, r.w as usize);
+                for row in 0..r.rows {
+                    if row > 0 {
+                        pos += ow;
+                        wb -= self.rf_step;
+                    }
+                    visit(pos, r.n as usize, wb);
+                }
+            }
+            Geo::Linear { col } => visit(0, 1, col[idx] as usize * self.f),
+        }
+    }
+
+    /// [`Self::for_spans`] computed from the geometry (what [`Self::rf`] tabulates).
+    fn spans_calc(&self, idx: usize, mut visit: impl FnMut(usize, usize, usize)) {
         match &self.geo {
             Geo::Conv {
                 h,
@@ -333,6 +366,36 @@ impl PLayer {
             Geo::Linear { col } => visit(0, 1, col[idx] as usize * self.f),
         }
     }
+}
+
+/// Where an event at one input position lands in a conv layer (see [`PLayer::for_spans`]):
+/// `rows` output rows of `n` consecutive positions, the first at `pos`, each next one `ow`
+/// further; weights at `w`, each next row [`PLayer::rf_step`] lower (one kernel row up).
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct Rf {
+    pos: u32,
+    n: u32,
+    w: u32,
+    rows: u32,
+}
+
+/// [`PLayer::rf`] for `nin` input positions (empty for linear layers).
+fn receptive_fields(pl: &PLayer, nin: usize) -> Vec<Rf> {
+    if !matches!(pl.geo, Geo::Conv { .. }) {
+        return Vec::new();
+    }
+    (0..nin)
+        .map(|idx| {
+            let mut r = Rf::default();
+            pl.spans_calc(idx, |pos, n, w| {
+                if r.rows == 0 {
+                    (r.pos, r.n, r.w) = (pos as u32, n as u32, w as u32);
+                }
+                r.rows += 1;
+            });
+            r
+        })
+        .collect()
 }
 
 /// Per residue `r < sw` of `kx mod sw`: `(first column in a regrouped kernel row, largest kx)`
@@ -399,7 +462,7 @@ mod tests {
             res: span_residues(kw, sw),
         };
         let wspan = span_weights(&geo, &wt, f);
-        PLayer {
+        let mut pl = PLayer {
             geo,
             f,
             p: oh * ow,
@@ -409,7 +472,11 @@ mod tests {
             full: true,
             franges: Vec::new(),
             fcum: Vec::new(),
-        }
+            rf: Vec::new(),
+            rf_step: 0,
+        };
+        pl.set_receptive_fields(cin * h * w);
+        pl
     }
 
     #[test]
