@@ -37,12 +37,17 @@
 //!
 //! | case | work | time | synaptic events/s |
 //! |---|---|---|---|
-//! | DynapCNN ball frame (108 px), speck2f, chip rule, full timing | 17,252 synops, 425 spikes, 4 cores | 65-97 us | 180-260 M |
-//! | Loihi 2 ball, 20 steps | 2.03 M synops, 17,851 spikes, 399 k neuron updates, 5 cores | 1.9-2.9 ms | 0.7-1.07 G |
-//! | synthetic 950 k synapses (1024-512-512-256-128 LIF), 100 steps | 47.4 M synops | 7.9-9.3 ms | 5.1-6.0 G |
+//! | DynapCNN ball frame (108 px), speck2f, chip rule, full timing | 17,252 synops, 425 spikes, 4 cores | 38-48 us | 360-460 M |
+//! | Loihi 2 ball, 20 steps | 2.03 M synops, 17,851 spikes, 399 k neuron updates, 5 cores | 1.2-1.5 ms | 1.4-1.7 G |
+//! | synthetic 950 k synapses (1024-512-512-256-128 LIF), 100 steps | 47.4 M synops | 7.2-9.4 ms | 5.0-6.6 G |
 //!
 //! A run simulates on one host thread (rayon only spreads independent frames), so these are
-//! per-host-core rates. Peak
+//! per-host-core rates. What makes them: a conv event walks one contiguous run of neurons per
+//! reached output row (kernels regrouped by `kx mod stride`, receptive fields tabulated per
+//! input position), the row kernels are written so that the baseline x86-64 target vectorises
+//! them, and a run's buffers are reused by the next run of the same engine. The synthetic case
+//! is bound by vector adds of weight rows, the Loihi case largely by the per-neuron LIF step
+//! (64-bit arithmetic that SSE2 does not vectorise). Peak
 //! memory of a Loihi 2 ball test run (engine and dense reference together): 27 MB.
 
 use serde::Serialize;
