@@ -37,12 +37,17 @@
 //!
 //! | case | work | time | synaptic events/s |
 //! |---|---|---|---|
-//! | DynapCNN ball frame (108 px), speck2f, chip rule, full timing | 17,252 synops, 425 spikes, 4 cores | 65-97 us | 180-260 M |
-//! | Loihi 2 ball, 20 steps | 2.03 M synops, 17,851 spikes, 399 k neuron updates, 5 cores | 1.9-2.9 ms | 0.7-1.07 G |
-//! | synthetic 950 k synapses (1024-512-512-256-128 LIF), 100 steps | 47.4 M synops | 7.9-9.3 ms | 5.1-6.0 G |
+//! | DynapCNN ball frame (108 px), speck2f, chip rule, full timing | 17,252 synops, 425 spikes, 4 cores | 38-48 us | 360-460 M |
+//! | Loihi 2 ball, 20 steps | 2.03 M synops, 17,851 spikes, 399 k neuron updates, 5 cores | 1.2-1.5 ms | 1.4-1.7 G |
+//! | synthetic 950 k synapses (1024-512-512-256-128 LIF), 100 steps | 47.4 M synops | 7.2-9.4 ms | 5.0-6.6 G |
 //!
 //! A run simulates on one host thread (rayon only spreads independent frames), so these are
-//! per-host-core rates. Peak
+//! per-host-core rates. What makes them: a conv event walks one contiguous run of neurons per
+//! reached output row (kernels regrouped by `kx mod stride`, receptive fields tabulated per
+//! input position), the row kernels are written so that the baseline x86-64 target vectorises
+//! them, and a run's buffers are reused by the next run of the same engine. The synthetic case
+//! is bound by vector adds of weight rows, the Loihi case largely by the per-neuron LIF step
+//! (64-bit arithmetic that SSE2 does not vectorise). Peak
 //! memory of a Loihi 2 ball test run (engine and dense reference together): 27 MB.
 
 use serde::Serialize;
@@ -270,6 +275,41 @@ pub struct Engine {
     cores: Vec<usize>,
     model_seed: Option<u64>,
     warnings: Vec<String>,
+    scratch: ScratchPool,
+}
+
+/// Run buffers kept between [`Engine::simulate`] calls: one per run in flight (a run takes one
+/// and gives it back), so parallel runs never share one. Buffers are reset before use: results
+/// do not depend on which run had them before.
+#[derive(Default)]
+struct ScratchPool(std::sync::Mutex<Vec<sim::Scratch>>);
+
+impl ScratchPool {
+    fn take(&self) -> sim::Scratch {
+        self.lock().pop().unwrap_or_default()
+    }
+
+    fn give(&self, s: sim::Scratch) {
+        self.lock().push(s);
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, Vec<sim::Scratch>> {
+        // A run that panicked left nothing half-written in the pool: carry on.
+        self.0.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+/// A clone starts with no buffers of its own.
+impl Clone for ScratchPool {
+    fn clone(&self) -> Self {
+        ScratchPool::default()
+    }
+}
+
+impl std::fmt::Debug for ScratchPool {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("ScratchPool")
+    }
 }
 
 impl Engine {
@@ -386,6 +426,7 @@ impl Engine {
             cores,
             model_seed: net.seed,
             warnings,
+            scratch: ScratchPool::default(),
         })
     }
 
@@ -413,7 +454,10 @@ impl Engine {
                 frame.shape, self.hw.input
             )));
         }
-        Ok(sim::Sim::new(self, traces).run(frame))
+        let scratch = self.scratch.take();
+        let (result, scratch) = sim::Sim::new(self, traces, scratch).run(frame);
+        self.scratch.give(scratch);
+        Ok(result)
     }
 
     /// Runs every frame as an independent inference (in parallel over frames, reduced in

@@ -2,10 +2,12 @@
 
 use super::core::{CoreServer, Counts};
 use super::mesh::MeshModel;
+use super::program::PLayer;
 use super::queue::{Phase, Ps, Queue};
 use super::{Engine, Frame, FrameResult, Mode};
 use crate::dense::LayerTrace;
-use crate::neuron::{dynapcnn, loihi, Arith, HwLayer, HwNeuron};
+use crate::neuron::dynapcnn::{self, IfParams};
+use crate::neuron::{loihi, Arith, HwLayer, HwNeuron};
 use crate::report::{CoreStat, FrameStats, LayerStat, LinkStat};
 
 /// Largest DynapCNN input count per pixel and frame: more is surely a unit error, and would
@@ -50,6 +52,54 @@ struct LayerState {
     slot_busy: Vec<Ps>,
 }
 
+/// `v` as `vec![T::default(); n]`, in its own allocation.
+fn zeroed<T: Clone + Default>(v: &mut Vec<T>, n: usize) {
+    v.clear();
+    v.resize(n, T::default());
+}
+
+impl LayerState {
+    /// At rest, sized for layer `hw` (program `p`) of `eng`; unused buffers empty.
+    fn reset(&mut self, eng: &Engine, hw: &HwLayer, p: &PLayer) {
+        let (arith, chip) = (eng.hw.arith, eng.mode == Mode::Chip);
+        let n = hw.neurons();
+        let on = |on: bool| if on { n } else { 0 };
+        let pooled = if hw.pool.is_some() && arith == Arith::Dynapcnn && !chip {
+            hw.post_shape.len()
+        } else {
+            0
+        };
+        zeroed(&mut self.acc, on(!chip));
+        zeroed(&mut self.acc_next, on(eng.mode == Mode::Stepped));
+        zeroed(&mut self.v, on(arith != Arith::Akida));
+        zeroed(&mut self.u, on(arith == Arith::Loihi));
+        zeroed(&mut self.pot, on(arith == Arith::Akida));
+        zeroed(&mut self.spikes, on(arith != Arith::Akida));
+        zeroed(&mut self.out_sum, hw.post_shape.len());
+        zeroed(&mut self.pooled, pooled);
+        zeroed(&mut self.pooled_slot, pooled);
+        zeroed(&mut self.slot_counts, p.slots.len());
+        zeroed(&mut self.slot_busy, p.slots.len());
+        self.sources_left = 0;
+        self.pending = 0;
+        self.fired = false;
+    }
+}
+
+/// The buffers of a run, handed from one run of an engine to the next so that a frame does
+/// not allocate its state, queue and scratch vectors again.
+#[derive(Default)]
+pub(super) struct Scratch {
+    q: Queue<Ev>,
+    cores: Vec<CoreServer>,
+    mesh: Option<MeshModel>,
+    ls: Vec<LayerState>,
+    spk: Vec<(u32, u32)>,
+    out: Vec<(u32, i32, u32)>,
+    pool: Vec<Vec<Msg>>,
+    tg: Vec<(u32, u32)>,
+}
+
 pub(super) struct Sim<'a> {
     eng: &'a Engine,
     q: Queue<Ev>,
@@ -85,62 +135,127 @@ fn post_targets(hw: &HwLayer, f: usize, pos: usize, mut visit: impl FnMut(usize)
     }
 }
 
+/// The non-zero elements of a frame as `(index, value)` events, values as `arith` reads them.
+fn input_events(arith: Arith, data: &[u32]) -> Vec<Msg> {
+    let value = |v: u32| match arith {
+        Arith::Dynapcnn => v.min(MAX_COUNT) as i32,
+        Arith::Loihi => 1,
+        Arith::Akida => v.min(255) as i32,
+    };
+    // Frames are sparse: skip all-zero blocks on one vectorised test.
+    const BLOCK: usize = 32;
+    let mut out = Vec::new();
+    for (b, blk) in data.chunks(BLOCK).enumerate() {
+        if blk.iter().fold(0, |a, &v| a | v) == 0 {
+            continue;
+        }
+        for (i, &v) in blk.iter().enumerate().filter(|(_, &v)| v != 0) {
+            out.push(((b * BLOCK + i) as u32, value(v)));
+        }
+    }
+    out
+}
+
+/// `row += scale(w)` (wrapping), element by element.
+///
+/// In blocks of [`ADD_BLOCK`] whose sums are all computed before any is stored: the compiler
+/// cannot see that the accumulator and the weights never overlap through the closures around
+/// this loop, and a plain loop stays scalar.
+#[inline]
+fn add_row(row: &mut [i32], w: &[i32], scale: impl Fn(i32) -> i32) {
+    let mut rc = row.chunks_exact_mut(ADD_BLOCK);
+    let mut wc = w.chunks_exact(ADD_BLOCK);
+    for (a, x) in (&mut rc).zip(&mut wc) {
+        let sum: [i32; ADD_BLOCK] = std::array::from_fn(|k| a[k].wrapping_add(scale(x[k])));
+        a.copy_from_slice(&sum);
+    }
+    for (a, &x) in rc.into_remainder().iter_mut().zip(wc.remainder()) {
+        *a = a.wrapping_add(scale(x));
+    }
+}
+
+/// Neurons per block of [`add_row`]: two SSE vectors.
+const ADD_BLOCK: usize = 8;
+
+/// One event of the chip rule at input position `idx`: every neuron of slot `s` it reaches
+/// integrates it, and the ones that fire go to `spk` as `(channel, position)` in target order.
+/// Returns the synaptic operations.
+fn chip_integrate(
+    p: &PLayer,
+    s: usize,
+    v: &mut [i32],
+    idx: usize,
+    params: &IfParams,
+    tg: &mut Vec<(u32, u32)>,
+    spk: &mut Vec<(u32, u32)>,
+) -> usize {
+    let f = p.f;
+    let mut syn = 0;
+    if p.full {
+        // Whole output rows: one long run of neurons per reached row (see `for_spans`).
+        let ws = p.span_weights();
+        p.for_spans(idx, |pos, n, wb| {
+            let len = n * f;
+            let row = &mut v[pos * f..pos * f + len];
+            dynapcnn::event_row(row, &ws[wb..wb + len], params, |i| {
+                spk.push(((i % f) as u32, (pos + i / f) as u32))
+            });
+            syn += len;
+        });
+        return syn;
+    }
+    p.targets_into(idx, tg);
+    for &(pos, wb) in tg.iter() {
+        let (pos, wb) = (pos as usize, wb as usize);
+        let (f0, f1) = p.frange(s, pos);
+        let row = &mut v[pos * f + f0..pos * f + f1];
+        dynapcnn::event_row(row, &p.wt[wb + f0..wb + f1], params, |o| {
+            spk.push(((f0 + o) as u32, pos as u32))
+        });
+        syn += f1 - f0;
+    }
+    syn
+}
+
 impl<'a> Sim<'a> {
-    pub fn new(eng: &'a Engine, traces: bool) -> Sim<'a> {
-        let arith = eng.hw.arith;
-        let ls = eng
-            .hw
-            .layers
-            .iter()
-            .zip(&eng.prog)
-            .map(|(hw, p)| {
-                let n = hw.neurons();
-                let z = |on: bool| if on { vec![0; n] } else { Vec::new() };
-                let chip = eng.mode == Mode::Chip;
-                LayerState {
-                    acc: z(!chip),
-                    acc_next: z(eng.mode == Mode::Stepped),
-                    v: z(arith != Arith::Akida),
-                    u: z(arith == Arith::Loihi),
-                    pot: if arith == Arith::Akida {
-                        vec![0; n]
-                    } else {
-                        Vec::new()
-                    },
-                    spikes: if arith != Arith::Akida {
-                        vec![0; n]
-                    } else {
-                        Vec::new()
-                    },
-                    out_sum: vec![0; hw.post_shape.len()],
-                    pooled: if hw.pool.is_some() && arith == Arith::Dynapcnn && !chip {
-                        vec![0; hw.post_shape.len()]
-                    } else {
-                        Vec::new()
-                    },
-                    pooled_slot: if hw.pool.is_some() && arith == Arith::Dynapcnn && !chip {
-                        vec![0; hw.post_shape.len()]
-                    } else {
-                        Vec::new()
-                    },
-                    slot_counts: vec![Counts::default(); p.slots.len()],
-                    slot_busy: vec![0; p.slots.len()],
-                    ..LayerState::default()
-                }
-            })
-            .collect();
+    /// A run of `eng` at rest, in the buffers of `scratch` (from an earlier run of the same
+    /// engine, or new): every one is reset to what a fresh one would hold.
+    pub fn new(eng: &'a Engine, traces: bool, scratch: Scratch) -> Sim<'a> {
+        let Scratch {
+            mut q,
+            mut cores,
+            mesh,
+            mut ls,
+            spk,
+            out,
+            pool,
+            tg,
+        } = scratch;
+        q.clear();
+        zeroed(&mut cores, eng.chip.core_count());
+        let mesh = match mesh {
+            Some(mut m) => {
+                m.reset();
+                m
+            }
+            None => eng.mesh.clone(),
+        };
+        ls.resize_with(eng.prog.len(), LayerState::default);
+        for ((st, hw), p) in ls.iter_mut().zip(&eng.hw.layers).zip(&eng.prog) {
+            st.reset(eng, hw, p);
+        }
         Sim {
             eng,
-            q: Queue::new(),
-            cores: vec![CoreServer::default(); eng.chip.core_count()],
-            mesh: eng.mesh.clone(),
+            q,
+            cores,
+            mesh,
             ls,
             input_events: 0,
             traces,
-            spk: Vec::new(),
-            out: Vec::new(),
-            pool: Vec::new(),
-            tg: Vec::new(),
+            spk,
+            out,
+            pool,
+            tg,
         }
     }
 
@@ -157,22 +272,8 @@ impl<'a> Sim<'a> {
         }
     }
 
-    pub fn run(mut self, frame: &Frame) -> FrameResult {
-        let arith = self.eng.hw.arith;
-        let input: Vec<Msg> = frame
-            .data
-            .iter()
-            .enumerate()
-            .filter(|(_, &v)| v != 0)
-            .map(|(i, &v)| {
-                let val = match arith {
-                    Arith::Dynapcnn => v.min(MAX_COUNT) as i32,
-                    Arith::Loihi => 1,
-                    Arith::Akida => v.min(255) as i32,
-                };
-                (i as u32, val)
-            })
-            .collect();
+    pub fn run(mut self, frame: &Frame) -> (FrameResult, Scratch) {
+        let input = input_events(self.eng.hw.arith, &frame.data);
         let mut now: Ps = 0;
         let mut barriers = 0;
         for _ in 0..self.eng.steps {
@@ -324,7 +425,6 @@ impl<'a> Sim<'a> {
         let f = p.f;
         let counts = eng.hw.arith == Arith::Dynapcnn;
         let mut syn = 0u64;
-        let full = p.full;
         for &(idx, val) in events {
             let mult = if counts { val.max(0) as u64 } else { 1 };
             let mut reach = 0usize;
@@ -332,30 +432,20 @@ impl<'a> Sim<'a> {
                 // The arithmetic does not depend on placement: the first core's copy of the
                 // event updates whole rows; every core (this one included) counts its own
                 // neurons for its synops and service time.
-                p.for_targets(idx as usize, |pos, wb| {
-                    let row = &mut acc[pos * f..pos * f + f];
-                    let w = &p.wt[wb..wb + f];
+                let ws = p.span_weights();
+                p.for_spans(idx as usize, |pos, n, wb| {
+                    let len = n * f;
+                    let row = &mut acc[pos * f..pos * f + len];
+                    let w = &ws[wb..wb + len];
                     if val == 1 {
-                        for (a, &x) in row.iter_mut().zip(w) {
-                            *a = a.wrapping_add(x);
-                        }
+                        add_row(row, w, |x| x);
                     } else {
-                        for (a, &x) in row.iter_mut().zip(w) {
-                            *a = a.wrapping_add(x.wrapping_mul(val));
-                        }
+                        add_row(row, w, |x| x.wrapping_mul(val));
                     }
-                    if full {
-                        reach += f;
-                    } else {
-                        let (f0, f1) = p.frange(s, pos);
-                        reach += f1 - f0;
-                    }
+                    reach += p.reach(s, pos, n);
                 });
             } else {
-                p.for_targets(idx as usize, |pos, _| {
-                    let (f0, f1) = p.frange(s, pos);
-                    reach += f1 - f0;
-                });
+                p.for_spans(idx as usize, |pos, n, _| reach += p.reach(s, pos, n));
             }
             syn += reach as u64 * mult;
         }
@@ -397,18 +487,7 @@ impl<'a> Sim<'a> {
             for _ in 0..val.max(0) {
                 spk.clear();
                 let st = &mut self.ls[l];
-                let v = &mut st.v;
-                let mut syn = 0usize;
-                p.targets_into(idx as usize, &mut tg);
-                for &(pos, wb) in &tg {
-                    let (pos, wb) = (pos as usize, wb as usize);
-                    let (f0, f1) = p.frange(s, pos);
-                    let row = &mut v[pos * f + f0..pos * f + f1];
-                    dynapcnn::event_row(row, &p.wt[wb + f0..wb + f1], &params, |o| {
-                        spk.push(((f0 + o) as u32, pos as u32))
-                    });
-                    syn += f1 - f0;
-                }
+                let syn = chip_integrate(p, s, &mut st.v, idx as usize, &params, &mut tg, &mut spk);
                 out.clear();
                 for &(o, pos) in &spk {
                     st.spikes[pos as usize * f + o as usize] += 1;
@@ -651,7 +730,7 @@ impl<'a> Sim<'a> {
         }
     }
 
-    fn finish(self, latency: Ps, barriers: u64) -> FrameResult {
+    fn finish(self, latency: Ps, barriers: u64) -> (FrameResult, Scratch) {
         let eng = self.eng;
         let mut layers = Vec::with_capacity(eng.prog.len());
         let mut cores: Vec<CoreStat> = eng
@@ -741,7 +820,7 @@ impl<'a> Sim<'a> {
         } else {
             Vec::new()
         };
-        FrameResult {
+        let result = FrameResult {
             stats: FrameStats {
                 latency_ps: latency,
                 steps: eng.steps,
@@ -754,6 +833,17 @@ impl<'a> Sim<'a> {
                 warnings: Vec::new(),
             },
             traces,
-        }
+        };
+        let scratch = Scratch {
+            q: self.q,
+            cores: self.cores,
+            mesh: Some(self.mesh),
+            ls: self.ls,
+            spk: self.spk,
+            out: self.out,
+            pool: self.pool,
+            tg: self.tg,
+        };
+        (result, scratch)
     }
 }
