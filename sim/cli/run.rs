@@ -337,7 +337,6 @@ pub fn layout_of(chip: &ChipSpec, net: &Network, p: &Placement) -> anyhow::Resul
     let spare = (0..chip.core_count())
         .find(|c| !used.contains(c))
         .unwrap_or(0);
-    let _ = Family::Akida;
     let mut groups = Vec::new();
     for layers in hardware_groups(net)? {
         let gp = p
@@ -400,8 +399,8 @@ fn detection(inputs: &[Input], report: &RunReport, truth: &Truth) -> Detection {
     }
 }
 
-/// Maps and runs one chip / model pair.
-pub struct Outcome2 {
+/// What mapping and running one chip / model pair produced.
+pub struct Simulated {
     /// The placement.
     pub placement: Placement,
     /// The run, when the network maps.
@@ -420,10 +419,10 @@ fn simulate(
     rule: DynapRule,
     mode: AkidaMode,
     seed: u64,
-) -> anyhow::Result<Outcome2> {
+) -> anyhow::Result<Simulated> {
     let placement = map::map(chip, net, &MapOptions { akida_mode: mode });
     if !placement.ok {
-        return Ok(Outcome2 {
+        return Ok(Simulated {
             placement,
             report: None,
             detection: None,
@@ -439,7 +438,7 @@ fn simulate(
     let frames: Vec<Frame> = inputs.iter().map(|i| i.frame.clone()).collect();
     let report = engine::run(chip, net, &layout, &frames, &opts)?;
     let detection = truth.map(|t| detection(inputs, &report, t));
-    Ok(Outcome2 {
+    Ok(Simulated {
         placement,
         report: Some(report),
         detection,
@@ -498,7 +497,7 @@ pub fn run_run(a: RunArgs) -> anyhow::Result<Outcome> {
     Ok(Outcome::Ok)
 }
 
-fn run_table(r: &RunReport, o: &Outcome2, input: &Path) -> String {
+fn run_table(r: &RunReport, o: &Simulated, input: &Path) -> String {
     let n = r.inferences_run.max(1) as f64;
     let mut s = format!(
         "{} on {} ({}), {} inference(s) of {} step(s) from {}\n",
