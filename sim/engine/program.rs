@@ -264,15 +264,24 @@ impl PLayer {
                 ow,
                 ..
             } => {
-                let hw = h * w;
-                let (c, y, x) = (idx / hw, (idx % hw) / w, idx % w);
                 // Iterate the reached output rows and columns directly (two divisions per
                 // axis instead of one per kernel tap).
-                let (t, u) = (y + ph, x + pw);
-                let oy_lo = (t + 1).saturating_sub(*kh).div_ceil(*sh);
-                let oy_hi = (t / sh + 1).min(*oh);
-                let ox_lo = (u + 1).saturating_sub(*kw).div_ceil(*sw);
-                let ox_hi = (u / sw + 1).min(*ow);
+                let Reach {
+                    c,
+                    t,
+                    u,
+                    oy_lo,
+                    oy_hi,
+                    ox_lo,
+                    ox_hi,
+                } = reach(
+                    idx,
+                    [*h, *w],
+                    [*kh, *kw],
+                    [*sh, *sw],
+                    [*ph, *pw],
+                    [*oh, *ow],
+                );
                 for oy in oy_lo..oy_hi {
                     let ky = t - oy * sh;
                     let row = (c * kh + ky) * kw;
@@ -342,13 +351,22 @@ impl PLayer {
                 ow,
                 res,
             } => {
-                let hw = h * w;
-                let (c, y, x) = (idx / hw, (idx % hw) / w, idx % w);
-                let (t, u) = (y + ph, x + pw);
-                let oy_lo = (t + 1).saturating_sub(*kh).div_ceil(*sh);
-                let oy_hi = (t / sh + 1).min(*oh);
-                let ox_lo = (u + 1).saturating_sub(*kw).div_ceil(*sw);
-                let ox_hi = (u / sw + 1).min(*ow);
+                let Reach {
+                    c,
+                    t,
+                    u,
+                    oy_lo,
+                    oy_hi,
+                    ox_lo,
+                    ox_hi,
+                } = reach(
+                    idx,
+                    [*h, *w],
+                    [*kh, *kw],
+                    [*sh, *sw],
+                    [*ph, *pw],
+                    [*oh, *ow],
+                );
                 if ox_lo >= ox_hi {
                     return;
                 }
@@ -365,6 +383,42 @@ impl PLayer {
             }
             Geo::Linear { col } => visit(0, 1, col[idx] as usize * self.f),
         }
+    }
+}
+
+/// The output rows `oy_lo..oy_hi` and columns `ox_lo..ox_hi` a conv input position reaches,
+/// with its channel `c` and padded coordinates `(t, u)` (kernel tap = `t - oy * sh`).
+struct Reach {
+    c: usize,
+    t: usize,
+    u: usize,
+    oy_lo: usize,
+    oy_hi: usize,
+    ox_lo: usize,
+    ox_hi: usize,
+}
+
+/// [`Reach`] of C-order input position `idx` of an `[h, w]` map.
+#[inline]
+fn reach(
+    idx: usize,
+    [h, w]: [usize; 2],
+    [kh, kw]: [usize; 2],
+    [sh, sw]: [usize; 2],
+    [ph, pw]: [usize; 2],
+    [oh, ow]: [usize; 2],
+) -> Reach {
+    let hw = h * w;
+    let (c, y, x) = (idx / hw, (idx % hw) / w, idx % w);
+    let (t, u) = (y + ph, x + pw);
+    Reach {
+        c,
+        t,
+        u,
+        oy_lo: (t + 1).saturating_sub(kh).div_ceil(sh),
+        oy_hi: (t / sh + 1).min(oh),
+        ox_lo: (u + 1).saturating_sub(kw).div_ceil(sw),
+        ox_hi: (u / sw + 1).min(ow),
     }
 }
 

@@ -7,20 +7,15 @@ fn speck_text() -> String {
     std::fs::read_to_string(root().join("chips/speck2f.toml")).unwrap()
 }
 
-/// Maps the ball model onto a chip file with `text`; returns stderr after checking exit 2.
-fn chip_error(name: &str, text: &str) -> String {
-    let d = tempdir(name);
-    let p = write(&d, "chip.toml", text);
-    let r = neurochip(&[
-        "map",
-        "--chip",
-        p.to_str().unwrap(),
-        "--model",
-        "models/ball-dynapcnn.toml",
-    ]);
+/// Runs `map` on `args`; checks exit 2, that stderr names `file` and that nothing
+/// panicked; returns stderr.
+fn map_error(args: &[&str], file: &str) -> String {
+    let mut all = vec!["map"];
+    all.extend_from_slice(args);
+    let r = neurochip(&all);
     assert_eq!(r.code, 2, "stdout {}\nstderr {}", r.stdout, r.stderr);
     assert!(
-        r.stderr.contains("chip.toml"),
+        r.stderr.contains(file),
         "error names the file: {}",
         r.stderr
     );
@@ -28,18 +23,29 @@ fn chip_error(name: &str, text: &str) -> String {
     r.stderr
 }
 
+/// Maps the ball model onto a chip file with `text`; returns stderr after checking exit 2.
+fn chip_error(name: &str, text: &str) -> String {
+    let d = tempdir(name);
+    let p = write(&d, "chip.toml", text);
+    map_error(
+        &[
+            "--chip",
+            p.to_str().unwrap(),
+            "--model",
+            "models/ball-dynapcnn.toml",
+        ],
+        "chip.toml",
+    )
+}
+
+/// Maps a model file with `text` onto speck2f; returns stderr after checking exit 2.
 fn model_error(name: &str, text: &str) -> String {
     let d = tempdir(name);
     let p = write(&d, "model.toml", text);
-    let r = neurochip(&["map", "--chip", "speck2f", "--model", p.to_str().unwrap()]);
-    assert_eq!(r.code, 2, "stdout {}\nstderr {}", r.stdout, r.stderr);
-    assert!(
-        r.stderr.contains("model.toml"),
-        "error names the file: {}",
-        r.stderr
-    );
-    assert!(!r.stderr.contains("panicked"), "{}", r.stderr);
-    r.stderr
+    map_error(
+        &["--chip", "speck2f", "--model", p.to_str().unwrap()],
+        "model.toml",
+    )
 }
 
 fn line_of(text: &str, needle: &str) -> usize {
