@@ -40,18 +40,26 @@ pub struct MeshModel {
     hop_ns: Ps,
     busy_until: Vec<Ps>,
     counts: Vec<LinkCounts>,
+    /// Mesh coordinates by core id, tabulated: [`MeshSpec::coords`] divides three times and
+    /// every packet burst needs two.
+    xy: Vec<(usize, usize)>,
 }
 
 impl MeshModel {
     /// Idle links for `spec`, with per-hop times.
     pub fn new(spec: &MeshSpec, hop_ew: Ps, hop_ns: Ps) -> Self {
         let n = spec.columns * spec.rows * 4;
+        let ids = spec
+            .positions
+            .len()
+            .max(spec.columns * spec.rows * spec.cores_per_node);
         MeshModel {
             spec: spec.clone(),
             hop_ew,
             hop_ns,
             busy_until: vec![0; n],
             counts: vec![LinkCounts::default(); n],
+            xy: (0..ids).map(|id| spec.coords(id)).collect(),
         }
     }
 
@@ -65,8 +73,12 @@ impl MeshModel {
     /// `depart`. X first, then Y; each link forwards the burst store-and-forward and is
     /// busy for `packets x hop time`, so a later burst on the same link waits.
     pub fn send(&mut self, from: usize, to: usize, depart: Ps, packets: u64) -> Route {
-        let (mut x, mut y) = self.spec.coords(from);
-        let (tx, ty) = self.spec.coords(to);
+        let coords = |id: usize| match self.xy.get(id) {
+            Some(&p) => p,
+            None => self.spec.coords(id),
+        };
+        let (mut x, mut y) = coords(from);
+        let (tx, ty) = coords(to);
         let mut r = Route {
             arrival: depart,
             ..Route::default()

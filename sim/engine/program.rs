@@ -5,6 +5,7 @@
 //! Convolution weights stay one shared kernel per layer; synapse lists are never unrolled.
 
 use super::{EngineError, GroupLayout};
+use crate::neuron::dynapcnn::LANES;
 use crate::neuron::{Arith, HwLayer, Synapses};
 
 /// The neurons one core holds: a contiguous range of C-order indices `f * P + p`.
@@ -49,6 +50,11 @@ pub(crate) struct PLayer {
     /// the taps one input event meets along an output row are contiguous, in output order
     /// (see [`Self::for_spans`]). Empty for linear layers, whose spans read `wt`.
     pub wspan: Vec<i32>,
+    /// DynapCNN chip rule: `wt` and `wspan` as 16-bit words (the state's width), so that one
+    /// SSE vector holds eight neurons; empty for other arithmetics.
+    pub wt16: Vec<i16>,
+    /// See [`Self::wt16`].
+    pub wspan16: Vec<i16>,
     pub slots: Vec<Slot>,
     /// One slot holding every neuron.
     pub full: bool,
@@ -57,6 +63,12 @@ pub(crate) struct PLayer {
     /// Per slot, `P + 1` prefix sums over positions of the channels it holds (multi-slot
     /// layers): the neurons of a run of positions in one subtraction.
     pub fcum: Vec<u32>,
+    /// DynapCNN: the post-pool C-order targets of channel-last neuron `q = pos * f + o` are
+    /// `post_tg[post_off[q]..post_off[q + 1]]`: tabulated, so that a spike costs no
+    /// division. Empty for other arithmetics.
+    pub post_off: Vec<u32>,
+    /// See [`Self::post_off`].
+    pub post_tg: Vec<u32>,
     /// Conv: per input position (C order), the output rows an event there reaches.
     pub rf: Vec<Rf>,
     /// Conv: weight offset from one reached output row to the next, `sh * kw * f`.
@@ -159,12 +171,21 @@ impl PLayer {
         }
         let full = slots.len() == 1 && slots[0].lo == 0 && slots[0].hi == n;
         let wspan = span_weights(&geo, &wt, f);
+        let (wt16, wspan16) = if arith == Arith::Dynapcnn {
+            (narrow(hw, &wt)?, narrow(hw, &wspan)?)
+        } else {
+            (Vec::new(), Vec::new())
+        };
         let mut pl = PLayer {
             geo,
             f,
             p,
             wt,
             wspan,
+            wt16,
+            wspan16,
+            post_off: Vec::new(),
+            post_tg: Vec::new(),
             slots,
             full,
             franges: Vec::new(),
@@ -173,6 +194,13 @@ impl PLayer {
             rf_step: 0,
         };
         pl.set_receptive_fields(hw.in_shape.len());
+        if arith == Arith::Dynapcnn {
+            pl.post_off.push(0);
+            for q in 0..n {
+                post_targets(hw, q % f, q / f, |t| pl.post_tg.push(t as u32));
+                pl.post_off.push(pl.post_tg.len() as u32);
+            }
+        }
         if !full {
             pl.franges = pl
                 .slots
@@ -312,12 +340,27 @@ impl PLayer {
         }
     }
 
+    /// The post-pool C-order targets of channel-last neuron `q` (DynapCNN only).
+    #[inline]
+    pub fn post_of(&self, q: usize) -> &[u32] {
+        &self.post_tg[self.post_off[q] as usize..self.post_off[q + 1] as usize]
+    }
+
+    /// [`Self::span_weights`] as 16-bit words (DynapCNN only).
+    #[inline]
+    pub fn span_weights16(&self) -> &[i16] {
+        match self.geo {
+            Geo::Conv { .. } => &self.wspan16,
+            Geo::Linear { .. } => &self.wt16,
+        }
+    }
+
     /// [`Self::for_targets`] with the reached positions of one output row merged: calls
     /// `visit(first position, positions, weight offset)` where the positions are consecutive
     /// and their `positions x f` weights start at the offset in [`Self::span_weights`]. Same
     /// positions and weights, in the same order, as `for_targets`; a few long rows instead of
     /// many rows of `f`, and no divisions (convolutions read [`Self::rf`]).
-    #[inline]
+    #[inline(always)]
     pub fn for_spans(&self, idx: usize, mut visit: impl FnMut(usize, usize, usize)) {
         match &self.geo {
             Geo::Conv { ow, .. } => {
@@ -382,6 +425,24 @@ impl PLayer {
                 }
             }
             Geo::Linear { col } => visit(0, 1, col[idx] as usize * self.f),
+        }
+    }
+}
+
+/// Post-pool C-order targets of neuron `(f, pos)`.
+#[inline]
+pub(crate) fn post_targets(hw: &HwLayer, f: usize, pos: usize, mut visit: impl FnMut(usize)) {
+    let ow = hw.out_shape.w;
+    match &hw.pool {
+        None => visit(f * hw.out_shape.h * ow + pos),
+        Some(pl) => {
+            let (y, x) = (pos / ow, pos % ow);
+            let (ph, pw) = (hw.post_shape.h, hw.post_shape.w);
+            for py in pl.windows(0, y, ph) {
+                for px in pl.windows(1, x, pw) {
+                    visit((f * ph + py) * pw + px);
+                }
+            }
         }
     }
 }
@@ -466,6 +527,25 @@ fn span_residues(kw: usize, sw: usize) -> Vec<(usize, usize)> {
         .collect()
 }
 
+/// `w` as 16-bit words, plus [`LANES`] zeros of slack for [`Rule16::row`]'s last block.
+/// DynapCNN weights are 8-bit after quantisation, so a wider one is a bug upstream, reported
+/// rather than wrapped.
+///
+/// [`Rule16::row`]: crate::neuron::dynapcnn::Rule16::row
+fn narrow(hw: &HwLayer, w: &[i32]) -> Result<Vec<i16>, EngineError> {
+    w.iter()
+        .chain(&[0; LANES])
+        .map(|&x| {
+            i16::try_from(x).map_err(|_| {
+                EngineError::Layout(format!(
+                    "hardware layer `{}`: weight {x} does not fit the 16-bit state",
+                    hw.name
+                ))
+            })
+        })
+        .collect()
+}
+
 /// Conv: `wt` regrouped for [`PLayer::for_spans`]; linear: empty.
 fn span_weights(geo: &Geo, wt: &[i32], f: usize) -> Vec<i32> {
     let Geo::Conv { kw, sw, res, .. } = geo else {
@@ -522,6 +602,10 @@ mod tests {
             p: oh * ow,
             wt,
             wspan,
+            wt16: Vec::new(),
+            wspan16: Vec::new(),
+            post_off: Vec::new(),
+            post_tg: Vec::new(),
             slots: Vec::new(),
             full: true,
             franges: Vec::new(),

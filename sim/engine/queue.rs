@@ -1,11 +1,13 @@
-//! The deterministic event queue: a binary heap keyed `(time, phase, seq)`, over items that
-//! wait in a slab.
+//! The deterministic event queue: a 4-ary min-heap keyed `(time, phase, seq)`, over items
+//! that wait in a slab.
 //!
 //! The insertion counter `seq` makes the order total: events with equal time and phase pop
 //! in the order they were pushed (FIFO), so a run never depends on heap internals.
-
-use std::cmp::Ordering;
-use std::collections::BinaryHeap;
+//!
+//! The heap is our own rather than `std`'s `BinaryHeap`: the key is one `u128`, and a pop
+//! walks the hole down choosing the smallest child by arithmetic, not a branch (Floyd's
+//! bottom-up pop). Which child is smaller is a coin toss the branch predictor loses, and the
+//! lost guesses were most of a frame's queue time.
 
 /// Picoseconds since the start of an inference.
 pub type Ps = u64;
@@ -19,40 +21,21 @@ pub enum Phase {
     Deliver,
 }
 
-/// A heap entry: the key and where the item waits. Kept small (24 bytes) because the heap
-/// moves entries on every push and pop; the items stay put in [`Queue::items`].
+/// A heap entry: the key and where the item waits. Kept small because the heap moves
+/// entries on every push and pop; the items stay put in [`Queue::items`].
+#[derive(Clone, Copy)]
 struct Entry {
-    time: Ps,
-    /// The phase in the top bit, the insertion count below: one comparison orders both.
-    order: u64,
+    /// Time in the high 64 bits; below it the phase bit, then the insertion count: one
+    /// comparison orders all three.
+    key: u128,
     slot: u32,
 }
 
-impl Entry {
-    fn key(&self) -> (Ps, u64) {
-        (self.time, self.order)
-    }
-}
+/// Children per heap node: half the levels of a binary heap, for three comparisons per
+/// level that do not branch on each other.
+const ARITY: usize = 4;
 
-impl PartialEq for Entry {
-    fn eq(&self, o: &Self) -> bool {
-        self.key() == o.key()
-    }
-}
-impl Eq for Entry {}
-impl PartialOrd for Entry {
-    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
-        Some(self.cmp(o))
-    }
-}
-impl Ord for Entry {
-    // Reversed: BinaryHeap is a max-heap and the earliest key must pop first.
-    fn cmp(&self, o: &Self) -> Ordering {
-        o.key().cmp(&self.key())
-    }
-}
-
-/// Top bit of [`Entry::order`]: `Update` sorts before `Deliver`.
+/// Top bit of the low half of [`Entry::key`]: `Update` sorts before `Deliver`.
 fn phase_bit(phase: Phase) -> u64 {
     match phase {
         Phase::Update => 0,
@@ -62,7 +45,8 @@ fn phase_bit(phase: Phase) -> u64 {
 
 /// A min-queue of `T` by `(time, phase, insertion order)`.
 pub struct Queue<T> {
-    heap: BinaryHeap<Entry>,
+    /// Min-heap: every entry's key is at most its children's (`4i + 1 ..= 4i + 4`).
+    heap: Vec<Entry>,
     /// Items by slot; `None` where free.
     items: Vec<Option<T>>,
     /// Free slots of `items`.
@@ -73,7 +57,7 @@ pub struct Queue<T> {
 impl<T> Default for Queue<T> {
     fn default() -> Self {
         Queue {
-            heap: BinaryHeap::new(),
+            heap: Vec::new(),
             items: Vec::new(),
             free: Vec::new(),
             seq: 0,
@@ -100,25 +84,70 @@ impl<T> Queue<T> {
             }
         };
         debug_assert!(self.seq < 1 << 63);
-        self.heap.push(Entry {
-            time,
-            order: phase_bit(phase) | self.seq,
+        let e = Entry {
+            key: (time as u128) << 64 | (phase_bit(phase) | self.seq) as u128,
             slot,
-        });
+        };
         self.seq += 1;
+        self.heap.push(e);
+        self.sift_up(self.heap.len() - 1, e);
+    }
+
+    /// Moves `e`, which belongs at index `i`, up to its place.
+    #[inline]
+    fn sift_up(&mut self, mut i: usize, e: Entry) {
+        while i > 0 {
+            let parent = (i - 1) / ARITY;
+            if self.heap[parent].key <= e.key {
+                break;
+            }
+            self.heap[i] = self.heap[parent];
+            i = parent;
+        }
+        self.heap[i] = e;
     }
 
     /// The earliest event, FIFO among equal keys.
     pub fn pop(&mut self) -> Option<(Ps, Phase, T)> {
-        let e = self.heap.pop()?;
-        let item = self.items[e.slot as usize].take()?;
-        self.free.push(e.slot);
-        let phase = if e.order >> 63 == 0 {
+        let last = self.heap.pop()?;
+        let top = if self.heap.is_empty() {
+            last
+        } else {
+            let top = self.heap[0];
+            // The hole at the root goes down to a leaf, always to the smallest child; the
+            // last entry then fills it and rises (rarely far: it came from the bottom).
+            let n = self.heap.len();
+            let mut i = 0;
+            loop {
+                let c = ARITY * i + 1;
+                if c + ARITY <= n {
+                    let k = |j: usize| self.heap[j].key;
+                    let a = c + (k(c + 1) < k(c)) as usize;
+                    let b = c + 2 + (k(c + 3) < k(c + 2)) as usize;
+                    let m = if k(b) < k(a) { b } else { a };
+                    self.heap[i] = self.heap[m];
+                    i = m;
+                } else {
+                    if c < n {
+                        let m = (c..n).min_by_key(|&j| self.heap[j].key).unwrap_or(c);
+                        self.heap[i] = self.heap[m];
+                        i = m;
+                    }
+                    break;
+                }
+            }
+            self.sift_up(i, last);
+            top
+        };
+        let item = self.items[top.slot as usize].take()?;
+        self.free.push(top.slot);
+        let order = top.key as u64;
+        let phase = if order >> 63 == 0 {
             Phase::Update
         } else {
             Phase::Deliver
         };
-        Some((e.time, phase, item))
+        Some(((top.key >> 64) as Ps, phase, item))
     }
 
     /// Drops every pending event and restarts the insertion count (keeps the allocations).
@@ -168,5 +197,39 @@ mod tests {
         let order: Vec<_> = std::iter::from_fn(|| q.pop().map(|e| e.2)).collect();
         assert_eq!(order, vec![32, 30, 31]);
         assert!(q.is_empty());
+    }
+
+    /// Interleaved pushes and pops against a sorted reference: the heap pops exactly the
+    /// smallest `(time, phase, seq)` each time.
+    #[test]
+    fn matches_a_sorted_reference() {
+        use rand::{RngExt, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        for round in 0..50 {
+            let mut q = Queue::new();
+            let mut want: Vec<(Ps, Phase, u64)> = Vec::new();
+            let mut seq = 0u64;
+            for _ in 0..400 {
+                if rng.random_range(0..3) > 0 || want.is_empty() {
+                    // Few distinct times, so that phase and FIFO order decide often.
+                    let t = rng.random_range(0..(round % 7 + 2) as u64 * 3);
+                    let ph = if rng.random_range(0..2) == 0 {
+                        Phase::Update
+                    } else {
+                        Phase::Deliver
+                    };
+                    q.push(t, ph, seq);
+                    want.push((t, ph, seq));
+                    seq += 1;
+                } else {
+                    want.sort();
+                    let w = want.remove(0);
+                    assert_eq!(q.pop(), Some(w));
+                }
+            }
+            want.sort();
+            let rest: Vec<_> = std::iter::from_fn(|| q.pop()).collect();
+            assert_eq!(rest, want);
+        }
     }
 }

@@ -2,11 +2,11 @@
 
 use super::core::{CoreServer, Counts};
 use super::mesh::MeshModel;
-use super::program::PLayer;
+use super::program::{post_targets, PLayer};
 use super::queue::{Phase, Ps, Queue};
 use super::{Engine, Frame, FrameResult, Mode};
 use crate::dense::LayerTrace;
-use crate::neuron::dynapcnn::{self, IfParams};
+use crate::neuron::dynapcnn::{self, Rule16, LANES};
 use crate::neuron::{loihi, Arith, HwLayer, HwNeuron};
 use crate::report::{CoreStat, FrameStats, LayerStat, LinkStat};
 
@@ -35,6 +35,8 @@ struct LayerState {
     /// Loihi: what arrives during this step, for the next one.
     acc_next: Vec<i32>,
     v: Vec<i32>,
+    /// DynapCNN chip rule: the membrane state in the chip's 16-bit words.
+    v16: Vec<i16>,
     u: Vec<i32>,
     /// Akida: last potentials.
     pot: Vec<i64>,
@@ -60,7 +62,10 @@ fn zeroed<T: Clone + Default>(v: &mut Vec<T>, n: usize) {
 
 impl LayerState {
     /// At rest, sized for layer `hw` (program `p`) of `eng`; unused buffers empty.
-    fn reset(&mut self, eng: &Engine, hw: &HwLayer, p: &PLayer) {
+    ///
+    /// The chip rule keeps spike counts and output sums only where they are read (traces,
+    /// the network's output): zeroing them for every layer was most of a frame's set-up.
+    fn reset(&mut self, eng: &Engine, hw: &HwLayer, p: &PLayer, traces: bool, output: bool) {
         let (arith, chip) = (eng.hw.arith, eng.mode == Mode::Chip);
         let n = hw.neurons();
         let on = |on: bool| if on { n } else { 0 };
@@ -71,11 +76,21 @@ impl LayerState {
         };
         zeroed(&mut self.acc, on(!chip));
         zeroed(&mut self.acc_next, on(eng.mode == Mode::Stepped));
-        zeroed(&mut self.v, on(arith != Arith::Akida));
+        zeroed(&mut self.v, on(arith != Arith::Akida && !chip));
+        // Slack for the last block of a row (see `Rule16::row`).
+        zeroed(&mut self.v16, if chip { n + LANES } else { 0 });
         zeroed(&mut self.u, on(arith == Arith::Loihi));
         zeroed(&mut self.pot, on(arith == Arith::Akida));
-        zeroed(&mut self.spikes, on(arith != Arith::Akida));
-        zeroed(&mut self.out_sum, hw.post_shape.len());
+        let kept = !chip || traces;
+        zeroed(&mut self.spikes, on(arith != Arith::Akida && kept));
+        zeroed(
+            &mut self.out_sum,
+            if kept || output {
+                hw.post_shape.len()
+            } else {
+                0
+            },
+        );
         zeroed(&mut self.pooled, pooled);
         zeroed(&mut self.pooled_slot, pooled);
         zeroed(&mut self.slot_counts, p.slots.len());
@@ -94,7 +109,7 @@ pub(super) struct Scratch {
     cores: Vec<CoreServer>,
     mesh: Option<MeshModel>,
     ls: Vec<LayerState>,
-    spk: Vec<(u32, u32)>,
+    spk: Vec<u32>,
     out: Vec<(u32, i32, u32)>,
     pool: Vec<Vec<Msg>>,
     tg: Vec<(u32, u32)>,
@@ -108,31 +123,13 @@ pub(super) struct Sim<'a> {
     ls: Vec<LayerState>,
     input_events: u64,
     traces: bool,
-    /// Scratch: one input event's output spikes `(f, p)`.
-    spk: Vec<(u32, u32)>,
+    /// Scratch: one input event's output spikes (channel-last neuron indices).
+    spk: Vec<u32>,
     out: Vec<(u32, i32, u32)>,
     /// Recycled batch vectors (saves an allocation per packet burst).
     pool: Vec<Vec<Msg>>,
     /// Scratch: the output rows one event reaches.
     tg: Vec<(u32, u32)>,
-}
-
-/// Post-pool C-order targets of neuron `(f, pos)`.
-#[inline]
-fn post_targets(hw: &HwLayer, f: usize, pos: usize, mut visit: impl FnMut(usize)) {
-    let ow = hw.out_shape.w;
-    match &hw.pool {
-        None => visit(f * hw.out_shape.h * ow + pos),
-        Some(pl) => {
-            let (y, x) = (pos / ow, pos % ow);
-            let (ph, pw) = (hw.post_shape.h, hw.post_shape.w);
-            for py in pl.windows(0, y, ph) {
-                for px in pl.windows(1, x, pw) {
-                    visit((f * ph + py) * pw + px);
-                }
-            }
-        }
-    }
 }
 
 /// The non-zero elements of a frame as `(index, value)` events, values as `arith` reads them.
@@ -178,28 +175,25 @@ fn add_row(row: &mut [i32], w: &[i32], scale: impl Fn(i32) -> i32) {
 const ADD_BLOCK: usize = 8;
 
 /// One event of the chip rule at input position `idx`: every neuron of slot `s` it reaches
-/// integrates it, and the ones that fire go to `spk` as `(channel, position)` in target order.
-/// Returns the synaptic operations.
+/// integrates it, and the ones that fire go to `spk` as channel-last indices `pos * F + f`,
+/// in target order. Returns the synaptic operations.
 fn chip_integrate(
     p: &PLayer,
     s: usize,
-    v: &mut [i32],
+    v: &mut [i16],
     idx: usize,
-    params: &IfParams,
+    rule: &Rule16,
     tg: &mut Vec<(u32, u32)>,
-    spk: &mut Vec<(u32, u32)>,
+    spk: &mut Vec<u32>,
 ) -> usize {
     let f = p.f;
     let mut syn = 0;
     if p.full {
         // Whole output rows: one long run of neurons per reached row (see `for_spans`).
-        let ws = p.span_weights();
+        let ws = p.span_weights16();
         p.for_spans(idx, |pos, n, wb| {
-            let len = n * f;
-            let row = &mut v[pos * f..pos * f + len];
-            dynapcnn::event_row(row, &ws[wb..wb + len], params, |i| {
-                spk.push(((i % f) as u32, (pos + i / f) as u32))
-            });
+            let (len, q) = (n * f, pos * f);
+            rule.row(&mut v[q..], &ws[wb..], len, q as u32, spk);
             syn += len;
         });
         return syn;
@@ -208,10 +202,8 @@ fn chip_integrate(
     for &(pos, wb) in tg.iter() {
         let (pos, wb) = (pos as usize, wb as usize);
         let (f0, f1) = p.frange(s, pos);
-        let row = &mut v[pos * f + f0..pos * f + f1];
-        dynapcnn::event_row(row, &p.wt[wb + f0..wb + f1], params, |o| {
-            spk.push(((f0 + o) as u32, pos as u32))
-        });
+        let q = pos * f + f0;
+        rule.row(&mut v[q..], &p.wt16[wb + f0..], f1 - f0, q as u32, spk);
         syn += f1 - f0;
     }
     syn
@@ -241,8 +233,8 @@ impl<'a> Sim<'a> {
             None => eng.mesh.clone(),
         };
         ls.resize_with(eng.prog.len(), LayerState::default);
-        for ((st, hw), p) in ls.iter_mut().zip(&eng.hw.layers).zip(&eng.prog) {
-            st.reset(eng, hw, p);
+        for (l, ((st, hw), p)) in ls.iter_mut().zip(&eng.hw.layers).zip(&eng.prog).enumerate() {
+            st.reset(eng, hw, p, traces, eng.hw.outputs.contains(&l));
         }
         Sim {
             eng,
@@ -471,7 +463,6 @@ impl<'a> Sim<'a> {
         let HwNeuron::If(params) = hw.neuron else {
             return;
         };
-        let f = p.f;
         let tm = eng.tm;
         let consumers = &hw.outputs;
         let fan: u64 = consumers
@@ -483,18 +474,23 @@ impl<'a> Sim<'a> {
         let mut spk = std::mem::take(&mut self.spk);
         let mut tg = std::mem::take(&mut self.tg);
         let mut out: Vec<Msg> = self.pool.pop().unwrap_or_default();
+        let rule = Rule16::new(&params);
         for &(idx, val) in events {
             for _ in 0..val.max(0) {
                 spk.clear();
                 let st = &mut self.ls[l];
-                let syn = chip_integrate(p, s, &mut st.v, idx as usize, &params, &mut tg, &mut spk);
+                let syn = chip_integrate(p, s, &mut st.v16, idx as usize, &rule, &mut tg, &mut spk);
                 out.clear();
-                for &(o, pos) in &spk {
-                    st.spikes[pos as usize * f + o as usize] += 1;
-                    post_targets(hw, o as usize, pos as usize, |q| {
-                        st.out_sum[q] += 1;
-                        out.push((q as u32, 1));
-                    });
+                for &q in &spk {
+                    if let Some(n) = st.spikes.get_mut(q as usize) {
+                        *n += 1;
+                    }
+                    for &t in p.post_of(q as usize) {
+                        if let Some(n) = st.out_sum.get_mut(t as usize) {
+                            *n += 1;
+                        }
+                        out.push((t, 1));
+                    }
                 }
                 let msgs = out.len() as u64 * fan;
                 let service = tm.msg_in
@@ -801,6 +797,8 @@ impl<'a> Sim<'a> {
                     };
                     let state = if !st.pot.is_empty() {
                         corder(&|q| st.pot[q])
+                    } else if !st.v16.is_empty() {
+                        corder(&|q| st.v16[q] as i64)
                     } else {
                         corder(&|q| st.v[q] as i64)
                     };

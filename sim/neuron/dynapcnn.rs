@@ -205,6 +205,106 @@ pub fn event_row(v: &mut [i32], w: &[i32], p: &IfParams, mut spike: impl FnMut(u
     }
 }
 
+/// Neurons per block of [`Rule16::row`]: one SSE vector of 16-bit words.
+pub const LANES: usize = 8;
+
+/// `LIVE[j]`: all ones in the first `j` lanes. A table rather than `k < j` per lane, which the
+/// compiler widens to 64-bit compares that SSE2 lacks.
+const LIVE: [[i16; LANES]; LANES + 1] = {
+    let mut t = [[0; LANES]; LANES + 1];
+    let mut j = 0;
+    while j <= LANES {
+        let mut k = 0;
+        while k < j {
+            t[j][k] = -1;
+            k += 1;
+        }
+        j += 1;
+    }
+    t
+};
+
+/// The chip's rule ([`event`]) in its own 16-bit words, with the constants of one layer
+/// worked out once: eight neurons per SSE vector, and `v + w` clamped to the state's range
+/// is a saturating 16-bit add.
+#[derive(Debug, Clone, Copy)]
+pub struct Rule16 {
+    // Each constant is stored broadcast to a whole vector: rows are short (often 12
+    // neurons), and broadcasting five constants per row was a third of a row's work.
+    thr: [i16; LANES],
+    /// All ones, or 0 when the threshold lies above the state's range (never reached).
+    fire: [i16; LANES],
+    min_v: [i16; LANES],
+    /// What a spike subtracts, and the mask kept of the difference (0 for a zero reset).
+    sub: [i16; LANES],
+    keep: [i16; LANES],
+}
+
+impl Rule16 {
+    /// The rule of `p`.
+    pub fn new(p: &IfParams) -> Rule16 {
+        let thr = p.threshold.clamp(STATE_MIN, STATE_MAX) as i16;
+        let (sub, keep) = match p.reset {
+            Reset::Subtract => (thr, -1),
+            Reset::Zero => (0, 0),
+        };
+        Rule16 {
+            thr: [thr; LANES],
+            fire: [if p.threshold > STATE_MAX { 0 } else { -1 }; LANES],
+            min_v: [p.min_v.clamp(STATE_MIN, STATE_MAX) as i16; LANES],
+            sub: [sub; LANES],
+            keep: [keep; LANES],
+        }
+    }
+
+    /// One event reaching the first `len` neurons of `v`, with weights `w`; pushes the
+    /// index (plus `base`) of each neuron that fires to `spk`, in order. Same results as
+    /// [`event`] per neuron.
+    ///
+    /// `v` and `w` must hold `len` rounded up to [`LANES`]: every block is a whole vector,
+    /// lanes past `len` masked off and left as they were (no scalar tail). Each block is
+    /// updated branch-free; only a block with a spike goes back over its lanes.
+    #[inline(always)]
+    pub fn row(&self, v: &mut [i16], w: &[i16], len: usize, base: u32, spk: &mut Vec<u32>) {
+        let blocks = len.div_ceil(LANES);
+        // One bounds check for the whole row; the blocks below index within it.
+        let (v, w) = (&mut v[..blocks * LANES], &w[..blocks * LANES]);
+        for b in 0..blocks {
+            let o = b * LANES;
+            let live = &LIVE[(len - o).min(LANES)];
+            let x: &mut [i16; LANES] = (&mut v[o..o + LANES]).try_into().unwrap();
+            let wi: &[i16; LANES] = w[o..o + LANES].try_into().unwrap();
+            let mut y = [0i16; LANES];
+            let mut m = [0i16; LANES];
+            for k in 0..LANES {
+                let on = live[k];
+                let s = x[k].saturating_add(wi[k]);
+                let f = -((s >= self.thr[k]) as i16) & self.fire[k] & on;
+                let r = ((s & !f) | (s.wrapping_sub(self.sub[k]) & self.keep[k] & f))
+                    .max(self.min_v[k]);
+                y[k] = (r & on) | (x[k] & !on);
+                m[k] = f;
+            }
+            *x = y;
+            if m.iter().any(|&f| f != 0) {
+                spikes_of(&m, base + o as u32, spk);
+            }
+        }
+    }
+}
+
+/// Pushes `base + k` for each lane `k` of `m` that is set: out of line, because spikes are
+/// rare and the unrolled lanes would crowd the hot loop out of its caller.
+#[cold]
+#[inline(never)]
+fn spikes_of(m: &[i16; LANES], base: u32, spk: &mut Vec<u32>) {
+    for (k, &f) in m.iter().enumerate() {
+        if f != 0 {
+            spk.push(base + k as u32);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -314,6 +414,35 @@ mod tests {
             let want: Vec<usize> = (0..6).filter(|&i| event(&mut b[i], w[i], &pr)).collect();
             assert_eq!(a, b);
             assert_eq!(fired, want);
+        }
+    }
+
+    #[test]
+    fn rule16_equals_event_per_neuron() {
+        let w = [127, -128, 60, 5, -1, 127, 0, 3, 100, -50, 7];
+        for reset in [Reset::Subtract, Reset::Zero] {
+            for (thr, min_v) in [(100, -300), (1, -32768), (32767, 0), (40000, -5), (5, 5)] {
+                let pr = p(thr, min_v, reset);
+                for start in [-32768, -400, -290, 0, 40, 99, 32700, 32767] {
+                    let mut a: Vec<i32> = (0..w.len() as i32)
+                        .map(|i| (start + 7 * i - 30).clamp(min_v, 32767))
+                        .collect();
+                    // Slack past the row, which the rule must leave as it is.
+                    let mut b: Vec<i16> = a.iter().map(|&x| x as i16).collect();
+                    b.extend([9999; 5]);
+                    let mut w16: Vec<i16> = w.iter().map(|&x| x as i16).collect();
+                    w16.extend([1; 5]);
+                    let mut want = vec![];
+                    event_row(&mut a, &w, &pr, |i| want.push(i));
+                    let mut got = vec![];
+                    Rule16::new(&pr).row(&mut b, &w16, w.len(), 0, &mut got);
+                    let got: Vec<usize> = got.iter().map(|&i| i as usize).collect();
+                    assert_eq!(b[w.len()..], [9999; 5]);
+                    let b32: Vec<i32> = b[..w.len()].iter().map(|&x| x as i32).collect();
+                    assert_eq!(b32, a, "thr {thr} min_v {min_v} start {start} {reset:?}");
+                    assert_eq!(got, want, "thr {thr} min_v {min_v} start {start} {reset:?}");
+                }
+            }
         }
     }
 

@@ -1,6 +1,7 @@
 //! Integration tests: one binary, a module per area.
 
 mod bad_input;
+mod chip_rule;
 mod common;
 mod engine;
 mod map_golden;
