@@ -360,7 +360,7 @@ impl PLayer {
     /// and their `positions x f` weights start at the offset in [`Self::span_weights`]. Same
     /// positions and weights, in the same order, as `for_targets`; a few long rows instead of
     /// many rows of `f`, and no divisions (convolutions read [`Self::rf`]).
-    #[inline(always)]
+    #[inline]
     pub fn for_spans(&self, idx: usize, mut visit: impl FnMut(usize, usize, usize)) {
         match &self.geo {
             Geo::Conv { ow, .. } => {
@@ -375,6 +375,21 @@ impl PLayer {
                 }
             }
             Geo::Linear { col } => visit(0, 1, col[idx] as usize * self.f),
+        }
+    }
+
+    /// The spans of [`Self::for_spans`] as `(first position, positions, weight offset, rows,
+    /// position step, weight step)`: row `r` starts at `pos + r * position step` with weights
+    /// at `w - r * weight step`. For a caller whose per-row body is better as its own loop.
+    #[inline]
+    pub fn spans(&self, idx: usize) -> (usize, usize, usize, usize, usize, usize) {
+        match &self.geo {
+            Geo::Conv { ow, .. } => {
+                let r = self.rf[idx];
+                let (pos, n, w, rows) = (r.pos as usize, r.n as usize, r.w as usize, r.rows as usize);
+                (pos, n, w, rows, *ow, self.rf_step)
+            }
+            Geo::Linear { col } => (0, 1, col[idx] as usize * self.f, 1, 0, 0),
         }
     }
 

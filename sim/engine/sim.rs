@@ -190,13 +190,16 @@ fn chip_integrate(
     let mut syn = 0;
     if p.full {
         // Whole output rows: one long run of neurons per reached row (see `for_spans`).
+        // A plain loop over the rows rather than `for_spans`'s callback, so that the rule's
+        // set-up is hoisted out of the rows of one event.
         let ws = p.span_weights16();
-        p.for_spans(idx, |pos, n, wb| {
-            let (len, q) = (n * f, pos * f);
-            rule.row(&mut v[q..], &ws[wb..], len, q as u32, spk);
-            syn += len;
-        });
-        return syn;
+        let (pos, n, wb, rows, dpos, dw) = p.spans(idx);
+        let len = n * f;
+        for r in 0..rows {
+            let q = (pos + r * dpos) * f;
+            rule.row(&mut v[q..], &ws[wb - r * dw..], len, q as u32, spk);
+        }
+        return len * rows;
     }
     p.targets_into(idx, tg);
     for &(pos, wb) in tg.iter() {
