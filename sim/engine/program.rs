@@ -386,7 +386,8 @@ impl PLayer {
         match &self.geo {
             Geo::Conv { ow, .. } => {
                 let r = self.rf[idx];
-                let (pos, n, w, rows) = (r.pos as usize, r.n as usize, r.w as usize, r.rows as usize);
+                let (pos, n, w, rows) =
+                    (r.pos as usize, r.n as usize, r.w as usize, r.rows as usize);
                 (pos, n, w, rows, *ow, self.rf_step)
             }
             Geo::Linear { col } => (0, 1, col[idx] as usize * self.f, 1, 0, 0),

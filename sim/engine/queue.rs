@@ -1,13 +1,14 @@
-//! The deterministic event queue: a 4-ary min-heap keyed `(time, phase, seq)`, over items
-//! that wait in a slab.
+//! The deterministic event queue: a min-queue keyed `(time, phase, seq)`.
 //!
 //! The insertion counter `seq` makes the order total: events with equal time and phase pop
-//! in the order they were pushed (FIFO), so a run never depends on heap internals.
+//! in the order they were pushed (FIFO), so a run never depends on the queue's internals.
 //!
-//! The heap is our own rather than `std`'s `BinaryHeap`: the key is one `u128`, and a pop
-//! walks the hole down choosing the smallest child by arithmetic, not a branch (Floyd's
-//! bottom-up pop). Which child is smaller is a coin toss the branch predictor loses, and the
-//! lost guesses were most of a frame's queue time.
+//! It is a merge of sorted runs rather than a heap of entries. A core that serves a burst
+//! pushes its output packets in time order, so consecutive pushes mostly extend one sorted
+//! run; a pop takes the smallest head among a handful of runs. A binary heap instead paid
+//! a sift through every level per pop, with a branch per level its predictor loses, and
+//! that was a fifth of a DynapCNN frame. Pushes out of order only start more runs: any
+//! push order is correct, a random one just degrades to a heap of one-entry runs.
 
 /// Picoseconds since the start of an inference.
 pub type Ps = u64;
@@ -21,21 +22,7 @@ pub enum Phase {
     Deliver,
 }
 
-/// A heap entry: the key and where the item waits. Kept small because the heap moves
-/// entries on every push and pop; the items stay put in [`Queue::items`].
-#[derive(Clone, Copy)]
-struct Entry {
-    /// Time in the high 64 bits; below it the phase bit, then the insertion count: one
-    /// comparison orders all three.
-    key: u128,
-    slot: u32,
-}
-
-/// Children per heap node: half the levels of a binary heap, for three comparisons per
-/// level that do not branch on each other.
-const ARITY: usize = 4;
-
-/// Top bit of the low half of [`Entry::key`]: `Update` sorts before `Deliver`.
+/// Top bit of the low half of a key: `Update` sorts before `Deliver`.
 fn phase_bit(phase: Phase) -> u64 {
     match phase {
         Phase::Update => 0,
@@ -43,23 +30,46 @@ fn phase_bit(phase: Phase) -> u64 {
     }
 }
 
+/// Time in the high 64 bits; below it the phase bit, then the insertion count: one
+/// comparison orders all three.
+type Key = u128;
+
+/// A sorted run: arena entries `head..end`, the first (smallest) key cached.
+#[derive(Debug, Clone, Copy)]
+struct Run {
+    head: usize,
+    end: usize,
+    key: Key,
+}
+
+/// Below this many arena entries the arena is never compacted.
+const COMPACT_MIN: usize = 4096;
+
 /// A min-queue of `T` by `(time, phase, insertion order)`.
 pub struct Queue<T> {
-    /// Min-heap: every entry's key is at most its children's (`4i + 1 ..= 4i + 4`).
-    heap: Vec<Entry>,
-    /// Items by slot; `None` where free.
-    items: Vec<Option<T>>,
-    /// Free slots of `items`.
-    free: Vec<u32>,
+    /// Entries of all runs, each run contiguous and sorted; taken ones are `None`.
+    arena: Vec<(Key, Option<T>)>,
+    /// Runs by id (ids of drained runs are reused).
+    runs: Vec<Run>,
+    free_runs: Vec<u32>,
+    /// Min-heap of the live runs' ids by head key.
+    heap: Vec<u32>,
+    /// The run that ends at the arena's end: a push with a larger key extends it.
+    tail: Option<u32>,
+    /// Entries not yet popped.
+    live: usize,
     seq: u64,
 }
 
 impl<T> Default for Queue<T> {
     fn default() -> Self {
         Queue {
+            arena: Vec::new(),
+            runs: Vec::new(),
+            free_runs: Vec::new(),
             heap: Vec::new(),
-            items: Vec::new(),
-            free: Vec::new(),
+            tail: None,
+            live: 0,
             seq: 0,
         }
     }
@@ -73,99 +83,148 @@ impl<T> Queue<T> {
 
     /// Schedules `item` at `time` in `phase`.
     pub fn push(&mut self, time: Ps, phase: Phase, item: T) {
-        let slot = match self.free.pop() {
-            Some(k) => {
-                self.items[k as usize] = Some(item);
-                k
+        debug_assert!(self.seq < 1 << 63);
+        let key = (time as Key) << 64 | (phase_bit(phase) | self.seq) as Key;
+        self.seq += 1;
+        self.live += 1;
+        if self.arena.len() >= COMPACT_MIN && self.arena.len() > 4 * self.live {
+            self.compact();
+        }
+        if let Some(t) = self.tail {
+            let r = &mut self.runs[t as usize];
+            if r.end == self.arena.len() && self.arena[r.end - 1].0 < key {
+                r.end += 1;
+                self.arena.push((key, Some(item)));
+                return;
+            }
+        }
+        let head = self.arena.len();
+        self.arena.push((key, Some(item)));
+        let run = Run {
+            head,
+            end: head + 1,
+            key,
+        };
+        let id = match self.free_runs.pop() {
+            Some(id) => {
+                self.runs[id as usize] = run;
+                id
             }
             None => {
-                self.items.push(Some(item));
-                (self.items.len() - 1) as u32
+                self.runs.push(run);
+                (self.runs.len() - 1) as u32
             }
         };
-        debug_assert!(self.seq < 1 << 63);
-        let e = Entry {
-            key: (time as u128) << 64 | (phase_bit(phase) | self.seq) as u128,
-            slot,
-        };
-        self.seq += 1;
-        self.heap.push(e);
-        self.sift_up(self.heap.len() - 1, e);
-    }
-
-    /// Moves `e`, which belongs at index `i`, up to its place.
-    #[inline]
-    fn sift_up(&mut self, mut i: usize, e: Entry) {
-        while i > 0 {
-            let parent = (i - 1) / ARITY;
-            if self.heap[parent].key <= e.key {
-                break;
-            }
-            self.heap[i] = self.heap[parent];
-            i = parent;
-        }
-        self.heap[i] = e;
+        self.tail = Some(id);
+        self.heap.push(id);
+        self.sift_up(self.heap.len() - 1);
     }
 
     /// The earliest event, FIFO among equal keys.
     pub fn pop(&mut self) -> Option<(Ps, Phase, T)> {
-        let last = self.heap.pop()?;
-        let top = if self.heap.is_empty() {
-            last
+        let &id = self.heap.first()?;
+        let r = &mut self.runs[id as usize];
+        let (key, item) = std::mem::take(&mut self.arena[r.head]);
+        r.head += 1;
+        self.live -= 1;
+        if r.head < r.end {
+            r.key = self.arena[r.head].0;
         } else {
-            let top = self.heap[0];
-            // The hole at the root goes down to a leaf, always to the smallest child; the
-            // last entry then fills it and rises (rarely far: it came from the bottom).
-            let n = self.heap.len();
-            let mut i = 0;
-            loop {
-                let c = ARITY * i + 1;
-                if c + ARITY <= n {
-                    let k = |j: usize| self.heap[j].key;
-                    let a = c + (k(c + 1) < k(c)) as usize;
-                    let b = c + 2 + (k(c + 3) < k(c + 2)) as usize;
-                    let m = if k(b) < k(a) { b } else { a };
-                    self.heap[i] = self.heap[m];
-                    i = m;
-                } else {
-                    if c < n {
-                        let m = (c..n).min_by_key(|&j| self.heap[j].key).unwrap_or(c);
-                        self.heap[i] = self.heap[m];
-                        i = m;
-                    }
-                    break;
-                }
+            // Drained: the last run takes the root's place.
+            self.free_runs.push(id);
+            if self.tail == Some(id) {
+                self.tail = None;
             }
-            self.sift_up(i, last);
-            top
-        };
-        let item = self.items[top.slot as usize].take()?;
-        self.free.push(top.slot);
-        let order = top.key as u64;
+            let last = self.heap.pop().unwrap_or(id);
+            if self.heap.is_empty() {
+                self.arena.clear();
+                self.tail = None;
+            } else {
+                self.heap[0] = last;
+            }
+        }
+        self.sift_down(0);
+        let order = key as u64;
         let phase = if order >> 63 == 0 {
             Phase::Update
         } else {
             Phase::Deliver
         };
-        Some(((top.key >> 64) as Ps, phase, item))
+        Some(((key >> 64) as Ps, phase, item?))
+    }
+
+    fn key_at(&self, i: usize) -> Key {
+        self.runs[self.heap[i] as usize].key
+    }
+
+    fn sift_up(&mut self, mut i: usize) {
+        while i > 0 {
+            let parent = (i - 1) / 2;
+            if self.key_at(parent) <= self.key_at(i) {
+                break;
+            }
+            self.heap.swap(i, parent);
+            i = parent;
+        }
+    }
+
+    fn sift_down(&mut self, mut i: usize) {
+        let n = self.heap.len();
+        loop {
+            let c = 2 * i + 1;
+            if c >= n {
+                return;
+            }
+            let c = if c + 1 < n && self.key_at(c + 1) < self.key_at(c) {
+                c + 1
+            } else {
+                c
+            };
+            if self.key_at(i) <= self.key_at(c) {
+                return;
+            }
+            self.heap.swap(i, c);
+            i = c;
+        }
+    }
+
+    /// Moves the live runs to the front of a fresh arena (keys and heap order unchanged),
+    /// so that a queue that never drains does not grow by every entry it ever held.
+    fn compact(&mut self) {
+        let mut arena = Vec::with_capacity(self.live * 2);
+        for &id in &self.heap {
+            let r = &mut self.runs[id as usize];
+            let head = arena.len();
+            arena.extend(
+                self.arena[r.head..r.end]
+                    .iter_mut()
+                    .map(|e| (e.0, e.1.take())),
+            );
+            (r.head, r.end) = (head, arena.len());
+        }
+        self.arena = arena;
+        self.tail = None;
     }
 
     /// Drops every pending event and restarts the insertion count (keeps the allocations).
     pub fn clear(&mut self) {
+        self.arena.clear();
+        self.runs.clear();
+        self.free_runs.clear();
         self.heap.clear();
-        self.items.clear();
-        self.free.clear();
+        self.tail = None;
+        self.live = 0;
         self.seq = 0;
     }
 
     /// Number of pending events.
     pub fn len(&self) -> usize {
-        self.heap.len()
+        self.live
     }
 
     /// True when nothing is pending.
     pub fn is_empty(&self) -> bool {
-        self.heap.is_empty()
+        self.live == 0
     }
 }
 
@@ -231,5 +290,57 @@ mod tests {
             let rest: Vec<_> = std::iter::from_fn(|| q.pop()).collect();
             assert_eq!(rest, want);
         }
+    }
+
+    /// A queue that never drains (a long sorted run, as spread input events are, with
+    /// pops and random pushes interleaved) compacts its arena and keeps the order.
+    #[test]
+    fn long_lived_queue_compacts_and_keeps_the_order() {
+        use rand::{RngExt, SeedableRng};
+        use std::cmp::Reverse;
+        use std::collections::BinaryHeap;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut q = Queue::new();
+        let mut want = BinaryHeap::new();
+        let mut seq = 0u64;
+        let mut push = |q: &mut Queue<u64>, want: &mut BinaryHeap<_>, t: Ps, ph: Phase| {
+            q.push(t, ph, seq);
+            want.push(Reverse((t, ph, seq)));
+            seq += 1;
+        };
+        for t in 0..10_000 {
+            push(&mut q, &mut want, t * 10, Phase::Deliver);
+        }
+        let mut now = 0;
+        let mut peak = 0;
+        for _ in 0..300_000 {
+            if rng.random_range(0..2) == 0 && !want.is_empty() {
+                let Reverse(w) = want.pop().unwrap();
+                assert_eq!(q.pop(), Some(w));
+                now = w.0;
+            } else {
+                let t = now + rng.random_range(0..500);
+                let ph = if rng.random_range(0..4) == 0 {
+                    Phase::Update
+                } else {
+                    Phase::Deliver
+                };
+                push(&mut q, &mut want, t, ph);
+            }
+            assert_eq!(q.len(), want.len());
+            // Compaction bounds the arena by the most entries ever live, not by every
+            // entry ever pushed (~160,000 here).
+            peak = peak.max(q.len());
+            assert!(
+                q.arena.len() <= 4 * peak + COMPACT_MIN,
+                "{} {peak}",
+                q.arena.len()
+            );
+        }
+        while let Some(Reverse(w)) = want.pop() {
+            assert_eq!(q.pop(), Some(w));
+        }
+        assert!(q.is_empty() && q.pop().is_none());
+        assert!(q.arena.is_empty());
     }
 }
