@@ -478,12 +478,13 @@ impl<'a> Sim<'a> {
         let mut tg = std::mem::take(&mut self.tg);
         let mut out: Vec<Msg> = self.pool.pop().unwrap_or_default();
         let rule = Rule16::new(&params);
+        // Counted here and stored once per batch.
+        let mut n = Counts::default();
         for &(idx, val) in events {
             for _ in 0..val.max(0) {
                 spk.clear();
                 let st = &mut self.ls[l];
                 let syn = chip_integrate(p, s, &mut st.v16, idx as usize, &rule, &mut tg, &mut spk);
-                out.clear();
                 for &q in &spk {
                     if let Some(n) = st.spikes.get_mut(q as usize) {
                         *n += 1;
@@ -496,25 +497,26 @@ impl<'a> Sim<'a> {
                     }
                 }
                 let msgs = out.len() as u64 * fan;
-                let service = tm.msg_in
+                clock += tm.msg_in
                     + syn as u64 * tm.synop
                     + spk.len() as u64 * tm.spike
                     + msgs * tm.msg_out;
-                clock += service;
-                let sc = &mut st.slot_counts[s];
-                sc.synops += syn as u64;
-                sc.neuron_updates += syn as u64;
-                sc.messages_in += 1;
-                sc.spikes += spk.len() as u64;
-                st.slot_busy[s] += service;
+                n.synops += syn as u64;
+                n.spikes += spk.len() as u64;
+                n.messages_in += 1;
                 if !out.is_empty() {
-                    self.send(l, s, clock, &out);
+                    let packets = out.len() as u64;
+                    let next = self.pool.pop().unwrap_or_default();
+                    self.send(l, s, clock, std::mem::replace(&mut out, next), packets);
                 }
             }
         }
+        n.neuron_updates = n.synops;
+        let st = &mut self.ls[l];
+        st.slot_counts[s].add(&n);
+        st.slot_busy[s] += clock - begin;
         self.spk = spk;
         self.tg = tg;
-        out.clear();
         self.pool.push(out);
         let c = &mut self.cores[slot.core];
         c.busy_ps += clock - begin;
@@ -522,21 +524,32 @@ impl<'a> Sim<'a> {
         c.used = true;
     }
 
-    /// Sends events from slot `s` of layer `l`, leaving at `depart`, to every core of every
-    /// consumer layer.
-    fn send(&mut self, l: usize, s: usize, depart: Ps, events: &[Msg]) {
+    /// Sends `events` (standing for `packets` messages) from slot `s` of layer `l`, leaving
+    /// at `depart`, to every core of every consumer layer. The last destination gets the
+    /// vector itself, the others copies.
+    fn send(&mut self, l: usize, s: usize, depart: Ps, events: Vec<Msg>, packets: u64) {
         let eng = self.eng;
         let from = eng.prog[l].slots[s].core;
-        let packets = self.packets(events);
-        for &h in &eng.hw.layers[l].outputs {
+        let outs = &eng.hw.layers[l].outputs;
+        let mut left: usize = outs.iter().map(|&h| eng.prog[h].slots.len()).sum();
+        let mut events = Some(events);
+        for &h in outs {
             for (hs, to) in eng.prog[h].slots.iter().enumerate() {
                 let r = self.mesh.send(from, to.core, depart, packets);
                 let sc = &mut self.ls[l].slot_counts[s];
                 sc.messages_out += packets;
                 sc.hops_ew += r.hops_ew;
                 sc.hops_ns += r.hops_ns;
-                let mut batch = self.pool.pop().unwrap_or_default();
-                batch.extend_from_slice(events);
+                left -= 1;
+                let batch = match (left, &events) {
+                    (0, _) => events.take().unwrap_or_default(),
+                    (_, Some(ev)) => {
+                        let mut b = self.pool.pop().unwrap_or_default();
+                        b.extend_from_slice(ev);
+                        b
+                    }
+                    (_, None) => Vec::new(),
+                };
                 self.q.push(
                     r.arrival,
                     Phase::Deliver,
@@ -550,6 +563,10 @@ impl<'a> Sim<'a> {
                     self.ls[h].pending += 1;
                 }
             }
+        }
+        if let Some(mut ev) = events {
+            ev.clear();
+            self.pool.push(ev);
         }
     }
 
@@ -717,7 +734,7 @@ impl<'a> Sim<'a> {
             sc.neuron_updates += n;
             sc.spikes += nspk;
             if !mine.is_empty() {
-                self.send(l, s, depart, &mine);
+                self.send(l, s, depart, mine, packets);
             }
         }
         self.out = out;
