@@ -72,6 +72,10 @@ impl MeshModel {
     /// Sends `packets` back-to-back packets from core `from` to core `to`, leaving at
     /// `depart`. X first, then Y; each link forwards the burst store-and-forward and is
     /// busy for `packets x hop time`, so a later burst on the same link waits.
+    ///
+    /// Inlined: returned through memory, the route's two hop counts were stored as two
+    /// words and read back as one vector, a store-forwarding stall per packet burst.
+    #[inline]
     pub fn send(&mut self, from: usize, to: usize, depart: Ps, packets: u64) -> Route {
         let coords = |id: usize| match self.xy.get(id) {
             Some(&p) => p,
