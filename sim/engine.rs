@@ -272,10 +272,21 @@ pub struct Engine {
     opts: RunOptions,
     tm: Tm,
     mesh: mesh::MeshModel,
+    /// Per hardware layer, per slot: where its spikes go, with the mesh route.
+    dests: Vec<Vec<Vec<Dest>>>,
     cores: Vec<usize>,
     model_seed: Option<u64>,
     warnings: Vec<String>,
     scratch: ScratchPool,
+}
+
+/// One destination of a slot's spikes: slot `slot` of hardware layer `layer`, reached over
+/// `path` (worked out once, not per packet burst).
+#[derive(Debug, Clone)]
+struct Dest {
+    layer: usize,
+    slot: usize,
+    path: mesh::Path,
 }
 
 /// Run buffers kept between [`Engine::simulate`] calls: one per run in flight (a run takes one
@@ -413,6 +424,33 @@ impl Engine {
             ));
         }
         let mesh = mesh::MeshModel::new(&chip.mesh, ps(t.hop_ew_ns), ps(t.hop_ns_ns));
+        let dests = hw
+            .layers
+            .iter()
+            .zip(&prog)
+            .map(|(l, p)| {
+                p.slots
+                    .iter()
+                    .map(|from| {
+                        l.outputs
+                            .iter()
+                            .flat_map(|&h| {
+                                prog[h]
+                                    .slots
+                                    .iter()
+                                    .enumerate()
+                                    .map(move |(hs, to)| (h, hs, to))
+                            })
+                            .map(|(h, hs, to)| Dest {
+                                layer: h,
+                                slot: hs,
+                                path: mesh.path(from.core, to.core),
+                            })
+                            .collect()
+                    })
+                    .collect()
+            })
+            .collect();
         Ok(Engine {
             chip: chip.clone(),
             hw,
@@ -423,6 +461,7 @@ impl Engine {
             opts: opts.clone(),
             tm,
             mesh,
+            dests,
             cores,
             model_seed: net.seed,
             warnings,

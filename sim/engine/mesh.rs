@@ -32,6 +32,15 @@ pub struct Route {
     pub hops_ns: u64,
 }
 
+/// One core-to-core route, worked out once per engine: the links in order with their
+/// hop times, and the hops along each axis.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Path {
+    links: Vec<(u32, Ps)>,
+    ew: u64,
+    ns: u64,
+}
+
 /// Link state of one inference.
 #[derive(Debug, Clone)]
 pub struct MeshModel {
@@ -69,37 +78,23 @@ impl MeshModel {
         self.counts.fill(LinkCounts::default());
     }
 
-    /// Sends `packets` back-to-back packets from core `from` to core `to`, leaving at
-    /// `depart`. X first, then Y; each link forwards the burst store-and-forward and is
-    /// busy for `packets x hop time`, so a later burst on the same link waits.
-    ///
-    /// Inlined: returned through memory, the route's two hop counts were stored as two
-    /// words and read back as one vector, a store-forwarding stall per packet burst.
-    #[inline]
-    pub fn send(&mut self, from: usize, to: usize, depart: Ps, packets: u64) -> Route {
+    /// The dimension-order route from core `from` to core `to`: X first, then Y.
+    pub fn path(&self, from: usize, to: usize) -> Path {
         let coords = |id: usize| match self.xy.get(id) {
             Some(&p) => p,
             None => self.spec.coords(id),
         };
         let (mut x, mut y) = coords(from);
         let (tx, ty) = coords(to);
-        let mut r = Route {
-            arrival: depart,
-            ..Route::default()
-        };
+        let mut p = Path::default();
         while (x, y) != (tx, ty) {
             let (dir, hop) = if x != tx {
                 (if tx > x { EAST } else { WEST }, self.hop_ew)
             } else {
                 (if ty > y { SOUTH } else { NORTH }, self.hop_ns)
             };
-            let link = (y * self.spec.columns + x) * 4 + dir;
-            let start = r.arrival.max(self.busy_until[link]);
-            let busy = packets * hop;
-            self.busy_until[link] = start + busy;
-            self.counts[link].messages += packets;
-            self.counts[link].busy_ps += busy;
-            r.arrival = start + busy;
+            p.links
+                .push((((y * self.spec.columns + x) * 4 + dir) as u32, hop));
             match dir {
                 EAST => x += 1,
                 WEST => x -= 1,
@@ -107,12 +102,43 @@ impl MeshModel {
                 _ => y -= 1,
             }
             if dir <= WEST {
-                r.hops_ew += packets;
+                p.ew += 1;
             } else {
-                r.hops_ns += packets;
+                p.ns += 1;
             }
         }
-        r
+        p
+    }
+
+    /// Sends `packets` back-to-back packets along `path`, leaving at `depart`. Each link
+    /// forwards the burst store-and-forward and is busy for `packets x hop time`, so a later
+    /// burst on the same link waits.
+    ///
+    /// Inlined: returned through memory, the route's two hop counts were stored as two
+    /// words and read back as one vector, a store-forwarding stall per packet burst.
+    #[inline]
+    pub fn send_path(&mut self, path: &Path, depart: Ps, packets: u64) -> Route {
+        let mut arrival = depart;
+        for &(link, hop) in &path.links {
+            let link = link as usize;
+            let start = arrival.max(self.busy_until[link]);
+            let busy = packets * hop;
+            self.busy_until[link] = start + busy;
+            self.counts[link].messages += packets;
+            self.counts[link].busy_ps += busy;
+            arrival = start + busy;
+        }
+        Route {
+            arrival,
+            hops_ew: path.ew * packets,
+            hops_ns: path.ns * packets,
+        }
+    }
+
+    /// [`Self::send_path`] on the route from core `from` to core `to`.
+    pub fn send(&mut self, from: usize, to: usize, depart: Ps, packets: u64) -> Route {
+        let path = self.path(from, to);
+        self.send_path(&path, depart, packets)
     }
 
     /// Used links as `(node, direction name, counts)`, in link order.

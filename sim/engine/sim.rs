@@ -529,39 +529,34 @@ impl<'a> Sim<'a> {
     /// vector itself, the others copies.
     fn send(&mut self, l: usize, s: usize, depart: Ps, events: Vec<Msg>, packets: u64) {
         let eng = self.eng;
-        let from = eng.prog[l].slots[s].core;
-        let outs = &eng.hw.layers[l].outputs;
-        let mut left: usize = outs.iter().map(|&h| eng.prog[h].slots.len()).sum();
+        let dests = &eng.dests[l][s];
         let mut events = Some(events);
-        for &h in outs {
-            for (hs, to) in eng.prog[h].slots.iter().enumerate() {
-                let r = self.mesh.send(from, to.core, depart, packets);
-                let sc = &mut self.ls[l].slot_counts[s];
-                sc.messages_out += packets;
-                sc.hops_ew += r.hops_ew;
-                sc.hops_ns += r.hops_ns;
-                left -= 1;
-                let batch = match (left, &events) {
-                    (0, _) => events.take().unwrap_or_default(),
-                    (_, Some(ev)) => {
-                        let mut b = self.pool.pop().unwrap_or_default();
-                        b.extend_from_slice(ev);
-                        b
-                    }
-                    (_, None) => Vec::new(),
-                };
-                self.q.push(
-                    r.arrival,
-                    Phase::Deliver,
-                    Ev::Batch {
-                        layer: h,
-                        slot: hs,
-                        events: batch,
-                    },
-                );
-                if eng.mode == Mode::Dataflow {
-                    self.ls[h].pending += 1;
+        for (k, d) in dests.iter().enumerate() {
+            let r = self.mesh.send_path(&d.path, depart, packets);
+            let sc = &mut self.ls[l].slot_counts[s];
+            sc.messages_out += packets;
+            sc.hops_ew += r.hops_ew;
+            sc.hops_ns += r.hops_ns;
+            let batch = match &events {
+                Some(_) if k + 1 == dests.len() => events.take().unwrap_or_default(),
+                Some(ev) => {
+                    let mut b = self.pool.pop().unwrap_or_default();
+                    b.extend_from_slice(ev);
+                    b
                 }
+                None => Vec::new(),
+            };
+            self.q.push(
+                r.arrival,
+                Phase::Deliver,
+                Ev::Batch {
+                    layer: d.layer,
+                    slot: d.slot,
+                    events: batch,
+                },
+            );
+            if eng.mode == Mode::Dataflow {
+                self.ls[d.layer].pending += 1;
             }
         }
         if let Some(mut ev) = events {
