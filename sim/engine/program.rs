@@ -5,8 +5,8 @@
 //! Convolution weights stay one shared kernel per layer; synapse lists are never unrolled.
 
 use super::{EngineError, GroupLayout};
-use crate::neuron::dynapcnn::LANES;
-use crate::neuron::{Arith, HwLayer, Synapses};
+use crate::neuron::dynapcnn::{Rule16, LANES};
+use crate::neuron::{Arith, HwLayer, HwNeuron, Synapses};
 
 /// The neurons one core holds: a contiguous range of C-order indices `f * P + p`.
 #[derive(Debug, Clone, Copy)]
@@ -63,6 +63,8 @@ pub(crate) struct PLayer {
     /// Per slot, `P + 1` prefix sums over positions of the channels it holds (multi-slot
     /// layers): the neurons of a run of positions in one subtraction.
     pub fcum: Vec<u32>,
+    /// DynapCNN: the chip rule of the layer's neurons, worked out once.
+    pub rule: Option<Rule16>,
     /// DynapCNN: the post-pool C-order targets of channel-last neuron `q = pos * f + o` are
     /// `post_tg[post_off[q]..post_off[q + 1]]`: tabulated, so that a spike costs no
     /// division. Empty for other arithmetics.
@@ -184,6 +186,10 @@ impl PLayer {
             wspan,
             wt16,
             wspan16,
+            rule: match hw.neuron {
+                HwNeuron::If(params) => Some(Rule16::new(&params)),
+                _ => None,
+            },
             post_off: Vec::new(),
             post_tg: Vec::new(),
             slots,
@@ -620,6 +626,7 @@ mod tests {
             wspan,
             wt16: Vec::new(),
             wspan16: Vec::new(),
+            rule: None,
             post_off: Vec::new(),
             post_tg: Vec::new(),
             slots: Vec::new(),

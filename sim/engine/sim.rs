@@ -460,31 +460,25 @@ impl<'a> Sim<'a> {
     /// The chip rule: events served one by one, each neuron fires at most once per event.
     fn serve_chip(&mut self, t: Ps, l: usize, s: usize, events: &[Msg]) {
         let eng = self.eng;
-        let hw = &eng.hw.layers[l];
         let p = &eng.prog[l];
         let slot = p.slots[s];
-        let HwNeuron::If(params) = hw.neuron else {
+        let Some(rule) = &p.rule else {
             return;
         };
         let tm = eng.tm;
-        let consumers = &hw.outputs;
-        let fan: u64 = consumers
-            .iter()
-            .map(|&h| eng.prog[h].slots.len() as u64)
-            .sum();
+        let fan = eng.dests[l][s].len() as u64;
         let mut clock = t.max(self.cores[slot.core].busy_until);
         let begin = clock;
         let mut spk = std::mem::take(&mut self.spk);
         let mut tg = std::mem::take(&mut self.tg);
         let mut out: Vec<Msg> = self.pool.pop().unwrap_or_default();
-        let rule = Rule16::new(&params);
         // Counted here and stored once per batch.
         let mut n = Counts::default();
         for &(idx, val) in events {
             for _ in 0..val.max(0) {
                 spk.clear();
                 let st = &mut self.ls[l];
-                let syn = chip_integrate(p, s, &mut st.v16, idx as usize, &rule, &mut tg, &mut spk);
+                let syn = chip_integrate(p, s, &mut st.v16, idx as usize, rule, &mut tg, &mut spk);
                 for &q in &spk {
                     if let Some(n) = st.spikes.get_mut(q as usize) {
                         *n += 1;
