@@ -534,3 +534,40 @@ pub fn run(
 ) -> Result<RunReport, EngineError> {
     Engine::new(chip, net, layout, opts)?.run(inputs)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Frames reuse one set of run buffers: after the first frame, the recycled packet
+    /// vectors must not grow with every frame (they once did, by one per Loihi send).
+    #[test]
+    fn run_buffers_do_not_grow_frame_by_frame() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let cases = [
+            ("loihi2", "ball-loihi2", false),
+            ("speck2f", "ball-dynapcnn", false),
+            ("speck2f", "ball-dynapcnn", true),
+        ];
+        for (chip, model, spread_inputs) in cases {
+            let chip = crate::chip::load_path(&root.join(format!("chips/{chip}.toml"))).unwrap();
+            let net = crate::model::load(&root.join(format!("models/{model}.toml"))).unwrap();
+            let layout = Layout::sequential(&chip, &net).unwrap();
+            let opts = RunOptions {
+                steps: 5,
+                spread_inputs,
+                ..RunOptions::default()
+            };
+            let eng = Engine::new(&chip, &net, &layout, &opts).unwrap();
+            let data = (0..net.input.len()).map(|i| (i % 7 == 0) as u32).collect();
+            let frame = Frame::new(net.input, data).unwrap();
+            let pooled = |eng: &Engine| eng.scratch.lock()[0].pooled();
+            eng.simulate(&frame, false).unwrap();
+            let after_one = pooled(&eng);
+            for _ in 0..5 {
+                eng.simulate(&frame, false).unwrap();
+            }
+            assert_eq!(pooled(&eng), after_one, "{}", chip.name);
+        }
+    }
+}

@@ -115,6 +115,14 @@ pub(super) struct Scratch {
     tg: Vec<(u32, u32)>,
 }
 
+#[cfg(test)]
+impl Scratch {
+    /// Recycled packet vectors held.
+    pub(super) fn pooled(&self) -> usize {
+        self.pool.len()
+    }
+}
+
 pub(super) struct Sim<'a> {
     eng: &'a Engine,
     q: Queue<Ev>,
@@ -335,13 +343,15 @@ impl<'a> Sim<'a> {
                     for &(idx, val) in input {
                         let (n, v) = if unit { (val.max(0), 1) } else { (1, val) };
                         for _ in 0..n {
+                            let mut events = self.pool.pop().unwrap_or_default();
+                            events.push((idx, v));
                             self.q.push(
                                 t,
                                 Phase::Deliver,
                                 Ev::Batch {
                                     layer: l,
                                     slot: s,
-                                    events: vec![(idx, v)],
+                                    events,
                                 },
                             );
                             self.ls[l].pending += 1;
@@ -349,13 +359,16 @@ impl<'a> Sim<'a> {
                         }
                     }
                 } else if !input.is_empty() {
+                    // Batches go back to the pool once served: take them from it too.
+                    let mut events = self.pool.pop().unwrap_or_default();
+                    events.extend_from_slice(input);
                     self.q.push(
                         start,
                         Phase::Deliver,
                         Ev::Batch {
                             layer: l,
                             slot: s,
-                            events: input.to_vec(),
+                            events,
                         },
                     );
                     self.ls[l].pending += 1;
@@ -703,11 +716,10 @@ impl<'a> Sim<'a> {
             .sum();
         let counts = self.counts_as_events();
         for (s, (&slot, &nspk)) in p.slots.iter().zip(&slot_spikes).enumerate() {
-            let mine: Vec<Msg> = out
-                .iter()
-                .filter(|e| e.2 as usize == s)
-                .map(|e| (e.0, e.1))
-                .collect();
+            // From the pool: the batch is returned to it once served, so a fresh vector
+            // here would grow the pool by one every send.
+            let mut mine: Vec<Msg> = self.pool.pop().unwrap_or_default();
+            mine.extend(out.iter().filter(|e| e.2 as usize == s).map(|e| (e.0, e.1)));
             let packets = if counts {
                 mine.iter().map(|e| e.1.max(0) as u64).sum()
             } else {
@@ -722,7 +734,9 @@ impl<'a> Sim<'a> {
             let sc = &mut st.slot_counts[s];
             sc.neuron_updates += n;
             sc.spikes += nspk;
-            if !mine.is_empty() {
+            if mine.is_empty() {
+                self.pool.push(mine);
+            } else {
                 self.send(l, s, depart, mine, packets);
             }
         }
