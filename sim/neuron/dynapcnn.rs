@@ -164,47 +164,6 @@ pub fn event(v: &mut i32, w: i32, p: &IfParams) -> bool {
     fired
 }
 
-/// [`event`] for one event reaching a row of neurons (one weight each); calls `spike(i)` for
-/// every neuron `i` of the row that fires.
-///
-/// Same results as calling [`event`] per neuron. Spikes are rare next to synaptic operations,
-/// so a row is first checked for any crossing and, without one, updated branch-free.
-#[inline]
-pub fn event_row(v: &mut [i32], w: &[i32], p: &IfParams, mut spike: impl FnMut(usize)) {
-    // `x + w >= thr` is `thr - 1 - x - w < 0`: OR the differences and test the sign, an
-    // integer reduction that vectorises (a `bool` fold does not). A 16-bit state plus an
-    // 8-bit weight stays within +-2^20, so a threshold clamped there decides the same.
-    // Rows are runs of `F` channels, often 4: both passes go in blocks of 4 (one vector each),
-    // which the compiler's 8-wide loops would leave to scalar code.
-    let below = p.threshold.clamp(-(1 << 20), 1 << 20) - 1;
-    let (vb, wb) = (v.chunks_exact(4), w.chunks_exact(4));
-    let tail = vb.remainder().iter().zip(wb.remainder());
-    let mut or = [tail.fold(0i32, |a, (&x, &wi)| a | (below - x - wi)); 4];
-    for (x, wi) in vb.zip(wb) {
-        for k in 0..4 {
-            or[k] |= below - x[k] - wi[k];
-        }
-    }
-    if (or[0] | or[1] | or[2] | or[3]) >= 0 {
-        let rest = |x: i32, wi: i32| (x + wi).clamp(p.min_v, STATE_MAX);
-        let mut vb = v.chunks_exact_mut(4);
-        let mut wb = w.chunks_exact(4);
-        for (x, wi) in (&mut vb).zip(&mut wb) {
-            let y: [i32; 4] = std::array::from_fn(|k| rest(x[k], wi[k]));
-            x.copy_from_slice(&y);
-        }
-        for (x, &wi) in vb.into_remainder().iter_mut().zip(wb.remainder()) {
-            *x = rest(*x, wi);
-        }
-        return;
-    }
-    for (i, (x, &wi)) in v.iter_mut().zip(w).enumerate() {
-        if event(x, wi, p) {
-            spike(i);
-        }
-    }
-}
-
 /// Neurons per block of [`Rule16::row`]: one SSE vector of 16-bit words.
 pub const LANES: usize = 8;
 
@@ -403,21 +362,6 @@ mod tests {
     }
 
     #[test]
-    fn event_row_equals_event_per_neuron() {
-        let pr = p(100, -300, Reset::Subtract);
-        let w = [127, -128, 60, 5, -1, 127];
-        for start in [-400, -290, 0, 40, 99, 32700] {
-            let mut a = [start, start + 3, start - 7, 50, -300, 32767];
-            let mut b = a;
-            let mut fired = vec![];
-            event_row(&mut a, &w, &pr, |i| fired.push(i));
-            let want: Vec<usize> = (0..6).filter(|&i| event(&mut b[i], w[i], &pr)).collect();
-            assert_eq!(a, b);
-            assert_eq!(fired, want);
-        }
-    }
-
-    #[test]
     fn rule16_equals_event_per_neuron() {
         let w = [127, -128, 60, 5, -1, 127, 0, 3, 100, -50, 7];
         for reset in [Reset::Subtract, Reset::Zero] {
@@ -432,8 +376,9 @@ mod tests {
                     b.extend([9999; 5]);
                     let mut w16: Vec<i16> = w.iter().map(|&x| x as i16).collect();
                     w16.extend([1; 5]);
-                    let mut want = vec![];
-                    event_row(&mut a, &w, &pr, |i| want.push(i));
+                    let want: Vec<usize> = (0..w.len())
+                        .filter(|&i| event(&mut a[i], w[i], &pr))
+                        .collect();
                     let mut got = vec![];
                     Rule16::new(&pr).row(&mut b, &w16, w.len(), 0, &mut got);
                     let got: Vec<usize> = got.iter().map(|&i| i as usize).collect();
