@@ -147,11 +147,16 @@ fn input_events(arith: Arith, data: &[u32]) -> Vec<Msg> {
         Arith::Loihi => 1,
         Arith::Akida => v.min(255) as i32,
     };
-    // Frames are sparse: skip all-zero blocks on one vectorised test.
-    const BLOCK: usize = 32;
+    // Frames are sparse: skip all-zero blocks on one vectorised test (the OR of a block
+    // whose length the compiler knows, so that it unrolls into vector ORs).
+    const BLOCK: usize = 64;
     let mut out = Vec::new();
     for (b, blk) in data.chunks(BLOCK).enumerate() {
-        if blk.iter().fold(0, |a, &v| a | v) == 0 {
+        let zero = match <&[u32; BLOCK]>::try_from(blk) {
+            Ok(a) => a.iter().fold(0, |a, &v| a | v) == 0,
+            Err(_) => blk.iter().all(|&v| v == 0),
+        };
+        if zero {
             continue;
         }
         for (i, &v) in blk.iter().enumerate().filter(|(_, &v)| v != 0) {
