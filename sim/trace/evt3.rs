@@ -25,6 +25,49 @@ const WRAP_THRESHOLD: u16 = 1 << 11;
 /// Words per block of the fast loop: a block with a problem is decoded again, exactly.
 const BLOCK: usize = 512;
 
+/// Events one block can give: twelve a word at most (VECT_12), to a power of two.
+const SCRATCH: usize = 16 * BLOCK;
+
+/// A word without CD events: OTHERS, CONTINUED_4, CONTINUED_12, EXT_TRIGGER.
+#[inline(always)]
+fn is_other(w: u16) -> bool {
+    let t = w >> 12;
+    t == 0x7 || t == 0xA || t >= 0xE
+}
+
+/// Clears in `keep`, from chunk `from` of 64 words on, the bits of the words of `words` that
+/// the fast loop skips ([`is_other`], or equal to the TIME_HIGH word `high`), and sets the
+/// others; returns the count of [`is_other`] words there and of all skipped ones. Written so
+/// that it compiles to vector instructions.
+fn skips(
+    words: &[u16; BLOCK + 4],
+    high: u16,
+    from: usize,
+    keep: &mut [u64; BLOCK / 64],
+) -> (u64, u64) {
+    let mut skip = [0u8; BLOCK];
+    let (mut others, mut skipped) = (0u16, 0u16);
+    for (s, &w) in skip[64 * from..].iter_mut().zip(&words[64 * from..BLOCK]) {
+        let other = is_other(w);
+        let skip = other | (w == high);
+        others += u16::from(other);
+        skipped += u16::from(skip);
+        *s = u8::from(skip);
+    }
+    for (m, s) in keep.iter_mut().zip(skip.chunks_exact(64)).skip(from) {
+        let mut bits = 0;
+        for (j, s) in s.chunks_exact(8).enumerate() {
+            let mut eight = [0u8; 8];
+            eight.copy_from_slice(s);
+            // Byte i (0 or 1) to bit 56 + i.
+            bits |=
+                (u64::from_le_bytes(eight).wrapping_mul(0x0102_0408_1020_4080) >> 56) << (8 * j);
+        }
+        *m = !bits;
+    }
+    (u64::from(others), u64::from(skipped))
+}
+
 /// EVT 3.0 decoder state.
 pub(crate) struct Evt3Decoder {
     width: u32,
@@ -45,6 +88,17 @@ pub(crate) struct Evt3Decoder {
     skip_fast: u32,
     /// Consecutive blocks the fast loop gave up on (capped), setting `skip_fast`.
     fast_misses: u32,
+    /// The events of the block in the fast loop.
+    scratch: Box<[Event; SCRATCH]>,
+    /// The last block of the fast loop had enough words to skip to make [`skips`] worth it
+    /// for the next one.
+    scan: bool,
+    /// Blocks the fast loop decoded, and the exact one.
+    #[cfg(test)]
+    blocks: (u64, u64),
+    /// Makes the fast loop always or never look for words to skip.
+    #[cfg(test)]
+    force_scan: Option<bool>,
 }
 
 impl Evt3Decoder {
@@ -65,6 +119,15 @@ impl Evt3Decoder {
             t: 0,
             skip_fast: 0,
             fast_misses: 0,
+            scratch: vec![Event::default(); SCRATCH]
+                .into_boxed_slice()
+                .try_into()
+                .expect("SCRATCH events"),
+            scan: true,
+            #[cfg(test)]
+            blocks: (0, 0),
+            #[cfg(test)]
+            force_scan: None,
         }
     }
 
@@ -103,8 +166,8 @@ impl Evt3Decoder {
     /// anything the fast loop does not handle (an error, a TIME_HIGH wrap, a time base near
     /// overflow) is thrown away and decoded again by [`Self::decode_exact`], which reports
     /// the problem at its exact offset. Both give the same events and counters for every
-    /// block the fast loop accepts (`tests::trace_evt3_fast_loop_agrees_with_the_exact_one`
-    /// compares them).
+    /// block the fast loop accepts (the `tests::trace_evt3_fast_loop_agrees_with_the_exact_one`
+    /// tests compare them, on random streams and on the EVK4 recording).
     pub fn decode(
         &mut self,
         data: &[u8],
@@ -140,6 +203,10 @@ impl Evt3Decoder {
                 self.skip_fast -= 1;
             } else if let Some(other) = self.decode_fast(block, out) {
                 ctx.stats.other += other;
+                #[cfg(test)]
+                {
+                    self.blocks.0 += 1;
+                }
                 self.fast_misses = 0;
                 continue;
             } else {
@@ -147,6 +214,10 @@ impl Evt3Decoder {
                 self.skip_fast = (1 << self.fast_misses) - 1;
             }
             out.truncate(start);
+            #[cfg(test)]
+            {
+                self.blocks.1 += 1;
+            }
             let at = offset + (i + b * 2 * BLOCK) as u64;
             self.decode_exact(block, at, ctx, out)?;
         }
@@ -163,25 +234,30 @@ impl Evt3Decoder {
     /// `out` and returns the count of non-CD words, or returns `None`, with the decoder
     /// untouched (but `out` maybe extended), when the block needs [`Self::decode_exact`].
     ///
-    /// In the real recordings nearly every event is TIME_LOW, ADDR_Y, ADDR_X or ADDR_Y,
-    /// ADDR_X, with TIME_HIGHs between events, mostly just before a TIME_LOW. A `match` per
-    /// word mispredicts on most of them; here the first word of such a group dispatches and
-    /// the rest of the group is taken directly, behind branches that mostly go the same
-    /// way. Nothing is reported here: an error, but also a TIME_HIGH wrap or an event that
-    /// is dropped rather than reported (one of an exposure-measurement row) sends the block
-    /// to the exact loop instead.
+    /// In the EVK4 recording an event is nearly always ADDR_Y, ADDR_X, most often after a
+    /// TIME_LOW; between events come, as they fall, TIME_HIGHs (one every 16 us, nearly all
+    /// repeating the current one: 14 % of the words) and runs of OTHERS and CONTINUED words
+    /// (10 %). A branch on "is the next word one of those" mispredicts about once an event,
+    /// so [`skips`] marks them for the whole block first (counting the second kind) and the
+    /// loop goes from one word it has to look at to the next with `trailing_zeros`. (Where
+    /// the block before had next to none of them, as in dense scenes, it looks at every
+    /// word instead.) The first word of a group dispatches, and the rest of the group (the
+    /// row after a TIME_LOW, the ADDR_X or VECT_BASE_X and vector after a row) is taken
+    /// directly, behind branches that mostly go the same way. Nothing is reported here: an
+    /// error, but also a TIME_HIGH wrap or an event that is dropped rather than reported
+    /// (one of an exposure-measurement row) sends the block to the exact loop instead.
     fn decode_fast(&mut self, block: &[u8], out: &mut Vec<Event>) -> Option<u64> {
         // With the time base this small no sum below can saturate or overflow, so plain
         // additions give what `time_of`'s saturating ones give.
         if self.time_base_us >= 1 << 62 || self.loops >= 1 << 30 {
             return None;
         }
-        let mut words = [0u16; BLOCK];
-        let n = block.len() / 2;
+        // The block's words, then words of an undefined type, which no look-ahead takes.
+        let n = (block.len() / 2).min(BLOCK);
+        let mut words = [0x9000u16; BLOCK + 4];
         for (w, c) in words.iter_mut().zip(block.chunks_exact(2)) {
             *w = u16::from_le_bytes([c[0], c[1]]);
         }
-        let words = &words[..n];
         let (width, height) = (self.width, self.height);
         let epoch = self.time_of(0, 0);
         let mut high_base = self.time_of(self.time_high, 0);
@@ -195,116 +271,195 @@ impl Evt3Decoder {
         let mut base_p = self.base_p;
         let mut other = 0u64;
         let mut k = 0;
-        // The event of the EVT_ADDR_X word `w`, or `None` when it is out of range or has no
-        // CD row: the exact loop decides whether that is an error or a count.
-        let addr_x = |w: u16, t: u64, y: u16, y_ok: bool| {
-            let x = w & 0x7ff;
-            (y_ok && u32::from(x) < width).then_some(Event {
-                t_us: t,
-                x,
-                y,
-                p: ((w >> 11) & 1) as u8,
-            })
-        };
-        while let Some(&first) = words.get(k) {
-            k += 1;
-            let mut w = first;
-            if w >> 12 == 0x8 {
-                let h = w & 0xfff;
-                if h > time_high {
-                    time_high = h;
-                    high_base = epoch + (u64::from(h) << 12);
-                    t = high_base;
-                } else if h < time_high {
+        // The block's events go to `events` (`len < SCRATCH`: the mask changes nothing but
+        // spares the bounds check), then to `out` in one copy.
+        let events = &mut *self.scratch;
+        let mut len = 0;
+        macro_rules! emit {
+            ($x:expr, $p:expr) => {{
+                events[len & (SCRATCH - 1)] = Event {
+                    t_us: t,
+                    x: $x,
+                    y,
+                    p: $p,
+                };
+                len += 1;
+            }};
+        }
+        // The event of the EVT_ADDR_X word `w`; out of range or without a CD row it goes to
+        // the exact loop, which decides whether that is an error or a count.
+        macro_rules! addr_x {
+            ($w:expr) => {{
+                let w: u16 = $w;
+                let x = w & 0x7ff;
+                if !(y_ok && u32::from(x) < width) {
                     return None;
                 }
-                // Most often TIME_LOW next: go on with it and the group after it.
-                match words.get(k) {
-                    Some(&low) if low >> 12 == 0x6 => {
-                        k += 1;
-                        w = low;
+                emit!(x, ((w >> 11) & 1) as u8);
+            }};
+        }
+        // The events of the vector word `w` from `base_x`; with a lane outside the sensor
+        // the block goes to the exact loop.
+        macro_rules! vector {
+            ($w:expr) => {{
+                let w: u16 = $w;
+                let (m, step) = if w >> 12 == 0x4 {
+                    (w & 0xfff, 12)
+                } else {
+                    (w & 0xff, 8)
+                };
+                if !is_cd {
+                    other += 1;
+                } else {
+                    // Every lane must fall inside the sensor.
+                    let room = if y_ok {
+                        width.saturating_sub(base_x)
+                    } else {
+                        0
+                    };
+                    if room < 16 && m >> room != 0 {
+                        return None;
                     }
-                    _ => continue,
+                    let mut m = m;
+                    while m != 0 {
+                        let b = m.trailing_zeros();
+                        m &= m - 1;
+                        emit!((base_x + b) as u16, base_p);
+                    }
                 }
-            }
-            match w >> 12 {
-                0x6 => {
+                base_x = base_x.saturating_add(step);
+            }};
+        }
+        // An EVT_ADDR_Y `w`, then what nearly always comes next: an EVT_ADDR_X, or a
+        // VECT_BASE_X and a vector.
+        macro_rules! row {
+            ($w:expr) => {{
+                let w: u16 = $w;
+                y = w & 0x7ff;
+                y_ok = y < height;
+                seen_y = true;
+                is_cd = true;
+                let (a, b) = (words[k], words[k + 1]);
+                if a >> 12 == 0x2 {
+                    addr_x!(a);
+                    k += 1;
+                } else if a >> 12 == 0x3 && (b >> 12).wrapping_sub(0x4) < 2 {
+                    base_x = u32::from(a & 0x7ff);
+                    base_p = ((a >> 11) & 1) as u8;
+                    vector!(b);
+                    k += 2;
+                }
+            }};
+        }
+        // Words the loop below skips: TIME_HIGHs that repeat the current one (the sensor
+        // sends one every 16 us) and words without CD events, counted here. Whether one
+        // comes next varies without a pattern: a branch on it would mispredict. Where the
+        // last block had few (dense scenes) finding them costs more than it saves: then the
+        // loop takes every word and counts those it could have skipped.
+        let mut keep = [!0u64; BLOCK / 64];
+        // Whether it looks for them: a pure matter of speed, the loop takes those words too.
+        let scan = self.scan;
+        #[cfg(test)]
+        let scan = self.force_scan.unwrap_or(scan);
+        let mut skipped = 0;
+        if scan {
+            let (others, s) = skips(&words, 0x8000 | time_high, 0, &mut keep);
+            (other, skipped) = (other + others, s);
+        }
+        // No word from `n` on.
+        if n < BLOCK {
+            keep[n >> 6] &= (1 << (n & 63)) - 1;
+        }
+        // One word `w`, the first of a group (a `break` when the mask of the chunk changed).
+        macro_rules! group {
+            ($w:expr) => {{
+                let w: u16 = $w;
+                let kind = w >> 12;
+                if kind == 0x6 {
                     let nt = high_base + u64::from(w & 0xfff);
                     if nt < t {
                         return None;
                     }
                     t = nt;
-                    // Nearly always ADDR_Y, ADDR_X next.
-                    if let [a, b, ..] = words[k..] {
-                        if a >> 12 == 0x0 && b >> 12 == 0x2 {
-                            y = a & 0x7ff;
-                            y_ok = y < height;
-                            seen_y = true;
-                            is_cd = true;
-                            out.push(addr_x(b, t, y, y_ok)?);
-                            k += 2;
+                    // Nearly always a row next.
+                    let a = words[k];
+                    if a >> 12 == 0x0 {
+                        k += 1;
+                        row!(a);
+                    }
+                } else if kind == 0x0 {
+                    row!(w);
+                } else {
+                    match kind {
+                        0x8 => {
+                            let h = w & 0xfff;
+                            if h == time_high {
+                                skipped += 1;
+                            } else if h < time_high {
+                                return None;
+                            } else {
+                                time_high = h;
+                                high_base = epoch + (u64::from(h) << 12);
+                                t = high_base;
+                                if scan {
+                                    // Skip the new current TIME_HIGH from here on.
+                                    skips(&words, w, k >> 6, &mut keep);
+                                    if n < BLOCK {
+                                        keep[n >> 6] &= (1 << (n & 63)) - 1;
+                                    }
+                                    break;
+                                }
+                            }
                         }
+                        0x2 => addr_x!(w),
+                        0x3 => {
+                            base_x = u32::from(w & 0x7ff);
+                            base_p = ((w >> 11) & 1) as u8;
+                        }
+                        0x4 | 0x5 => vector!(w),
+                        0x1 => {
+                            is_cd = false;
+                            y_ok = false;
+                            other += 1;
+                        }
+                        0x7 | 0xA | 0xE | 0xF => {
+                            other += 1;
+                            skipped += 1;
+                        }
+                        _ => return None,
                     }
                 }
-                0x0 => {
-                    y = w & 0x7ff;
-                    y_ok = y < height;
-                    seen_y = true;
-                    is_cd = true;
-                    // Nearly always ADDR_X next.
-                    if let Some(&b) = words.get(k) {
-                        if b >> 12 == 0x2 {
-                            out.push(addr_x(b, t, y, y_ok)?);
-                            k += 1;
-                        }
+            }};
+        }
+        while k < n {
+            let chunk = k >> 6;
+            let end = ((chunk + 1) << 6).min(n);
+            let kept = keep[chunk];
+            if kept == !0 {
+                // Nothing to skip in the chunk (but the mask may change on the way).
+                while k < end {
+                    let w = words[k];
+                    k += 1;
+                    group!(w);
+                }
+            } else {
+                // From word to word that is not skipped.
+                while k < end {
+                    let rest = kept >> (k & 63);
+                    if rest == 0 {
+                        k = end;
+                        break;
                     }
+                    k += rest.trailing_zeros() as usize;
+                    let w = words[k];
+                    k += 1;
+                    group!(w);
                 }
-                0x2 => out.push(addr_x(w, t, y, y_ok)?),
-                0x3 => {
-                    base_x = u32::from(w & 0x7ff);
-                    base_p = ((w >> 11) & 1) as u8;
-                }
-                0x4 | 0x5 => {
-                    let (m, step) = if w >> 12 == 0x4 {
-                        (w & 0xfff, 12)
-                    } else {
-                        (w & 0xff, 8)
-                    };
-                    if !is_cd {
-                        other += 1;
-                    } else {
-                        // Every lane must fall inside the sensor.
-                        let room = if y_ok {
-                            width.saturating_sub(base_x)
-                        } else {
-                            0
-                        };
-                        if room < 16 && m >> room != 0 {
-                            return None;
-                        }
-                        let mut m = m;
-                        while m != 0 {
-                            let b = m.trailing_zeros();
-                            m &= m - 1;
-                            out.push(Event {
-                                t_us: t,
-                                x: (base_x + b) as u16,
-                                y,
-                                p: base_p,
-                            });
-                        }
-                    }
-                    base_x = base_x.saturating_add(step);
-                }
-                0x1 => {
-                    is_cd = false;
-                    y_ok = false;
-                    other += 1;
-                }
-                0x7 | 0xA | 0xE | 0xF => other += 1,
-                _ => return None,
             }
         }
+        out.extend_from_slice(&events[..len]);
+        // The EVK4 recording skips a quarter of its words, the dense synthetic scene none.
+        self.scan = skipped as usize * 32 > n;
         self.t = t;
         self.y = y;
         self.y_ok = y_ok;
@@ -576,6 +731,249 @@ mod tests {
                     (exact.0, exact.1, exact.2, exact.3),
                     "round {round} lenient {lenient}"
                 );
+            }
+        }
+    }
+    /// Events, the error (offset, problem), `other`, problem counts, blocks of the fast loop
+    /// and of the exact one.
+    type Run = (
+        Vec<Event>,
+        Option<(u64, Problem)>,
+        u64,
+        [u64; 5],
+        (u64, u64),
+    );
+
+    /// Which loops decode a block.
+    #[derive(Clone, Copy, Debug)]
+    enum Mode {
+        /// The exact one only.
+        Exact,
+        /// The fast one where it can, looking for words to skip as it sees fit, always or
+        /// never.
+        Fast(Option<bool>),
+    }
+
+    /// Decodes the EVT 3.0 words `bytes` as a [`super::super::Reader`] does, `chunk` bytes
+    /// at most a call (the undecoded tail goes into the next).
+    fn run_chunked(bytes: &[u8], g: Geometry, lenient: bool, mode: Mode, chunk: usize) -> Run {
+        let mut d = Evt3Decoder::new(g, 1 << 30);
+        match mode {
+            Mode::Exact => d.skip_fast = u32::MAX,
+            Mode::Fast(scan) => d.force_scan = scan,
+        }
+        let mut ctx = Ctx {
+            path: "t.raw".into(),
+            lenient,
+            stats: Default::default(),
+        };
+        let (mut out, mut at, mut err) = (Vec::new(), 0, None);
+        while at < bytes.len() {
+            let end = (at + chunk).min(bytes.len());
+            let eof = end == bytes.len();
+            match d.decode(&bytes[at..end], 300 + at as u64, eof, &mut ctx, &mut out) {
+                Ok(0) if eof => break,
+                Ok(used) => at += used,
+                Err(e) => {
+                    err = Some((e.offset(), e.problem().expect("a data error")));
+                    break;
+                }
+            }
+        }
+        (out, err, ctx.stats.other, ctx.stats.problems, d.blocks)
+    }
+
+    /// The loops, strict and lenient, agree on `words`; returns the (adaptive) fast loop's
+    /// lenient run.
+    #[track_caller]
+    fn agree(words: &[u16], g: Geometry, chunk: usize, what: &str) -> Run {
+        let bytes: Vec<u8> = words.iter().flat_map(|w| w.to_le_bytes()).collect();
+        let mut last = None;
+        for lenient in [false, true] {
+            let exact = run_chunked(&bytes, g, lenient, Mode::Exact, chunk);
+            assert_eq!(exact.4 .0, 0, "{what}");
+            for scan in [Some(false), Some(true), None] {
+                let fast = run_chunked(&bytes, g, lenient, Mode::Fast(scan), chunk);
+                let what = format!("{what} lenient {lenient} scan {scan:?}");
+                assert_eq!(fast.1, exact.1, "{what}: error");
+                assert_eq!(fast.2, exact.2, "{what}: other");
+                assert_eq!(fast.3, exact.3, "{what}: problems");
+                assert!(fast.0 == exact.0, "{what}: events differ");
+                last = Some(fast);
+            }
+        }
+        last.expect("runs")
+    }
+
+    fn xorshift(mut s: u64) -> impl FnMut() -> u64 {
+        move || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            s
+        }
+    }
+
+    #[test]
+    fn trace_evt3_fast_loop_agrees_with_the_exact_one_on_the_evk4_recording() {
+        let p = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../shared/data/events/evk4_imx636_evt3.raw"
+        );
+        let Ok(file) = std::fs::read(p) else {
+            println!("skipping: {p} is absent");
+            return;
+        };
+        let mut at = 0;
+        while file[at] == b'%' {
+            at += file[at..]
+                .iter()
+                .position(|&b| b == b'\n')
+                .expect("header line")
+                + 1;
+        }
+        let words: Vec<u16> = file[at..]
+            .chunks_exact(2)
+            .map(|c| u16::from_le_bytes([c[0], c[1]]))
+            .collect();
+        let g = Geometry::EVK4;
+        // The whole recording: the fast loop takes nearly every block.
+        let (events, err, ..) = agree(&words, g, super::super::CHUNK, "whole");
+        assert_eq!((events.len(), err), (1_218_618, None));
+        let bytes: Vec<u8> = words.iter().flat_map(|w| w.to_le_bytes()).collect();
+        let (fast, exact) = run_chunked(&bytes, g, false, Mode::Fast(None), super::super::CHUNK).4;
+        assert!(exact * 1000 <= fast, "{fast} blocks fast, {exact} exact");
+        // Slices of it, from a TIME_HIGH, with a few words broken in each.
+        let mut rand = xorshift(0x2545_f491_4f6c_dd1d);
+        let highs: Vec<usize> = (0..words.len())
+            .filter(|&i| words[i] >> 12 == 0x8)
+            .collect();
+        for round in 0..60 {
+            let from = highs[rand() as usize % highs.len()];
+            let mut w = words[from..(from + 6000).min(words.len())].to_vec();
+            for _ in 0..round % 4 {
+                let i = 1 + rand() as usize % (w.len() - 1);
+                let v = rand() as u16;
+                w[i] = match rand() % 9 {
+                    // A TIME_HIGH, TIME_LOW, row or column off by a little or a lot.
+                    0 => 0x8000 | (w[i].wrapping_sub(v % 3) & 0xfff),
+                    1 => 0x8000 | (v & 0xfff),
+                    2 => 0x6000 | (v & 0xfff),
+                    3 => 715 + v % 8,
+                    4 => 0x2000 | (v & 0x800) | (1275 + v % 8),
+                    // A vector, maybe across the sensor's edge; an exposure-measurement row.
+                    5 => [0x3000 | (1268 + v % 12), 0x4000 | (v & 0xfff)][v as usize % 2],
+                    6 => 0x1000 | (v & 0xfff),
+                    _ => v,
+                };
+            }
+            agree(
+                &w,
+                g,
+                64 + rand() as usize % 3000,
+                &format!("slice {round}"),
+            );
+        }
+    }
+
+    #[test]
+    fn trace_evt3_fast_loop_agrees_with_the_exact_one_on_evk4_like_streams() {
+        let mut rand = xorshift(0x853c_49e6_748f_ea9b);
+        for round in 0..300 {
+            // A sensor 64x48 or EVK4.
+            let g = if round % 3 == 0 {
+                Geometry::EVK4
+            } else {
+                Geometry {
+                    width: 64,
+                    height: 48,
+                }
+            };
+            let (width, height) = (u64::from(g.width), u64::from(g.height));
+            // Clean streams, which the fast loop must take whole, then ones where a group now
+            // and then has something wrong or unusual.
+            let odds = [0, 0, 1500, 150, 25][round % 5];
+            let dense = round % 4 < 2;
+            let mut high = (rand() % 0x800) as u16;
+            let mut low = 0;
+            let mut words = vec![0x8000 | high];
+            let len = 1 + rand() as usize % 5000;
+            while words.len() < len {
+                let r = rand();
+                let odd = if odds > 0 && rand().is_multiple_of(odds) {
+                    1 + (r >> 8) % 9
+                } else {
+                    0
+                };
+                // The heartbeat: TIME_HIGHs that repeat the current one.
+                for _ in 0..[0, 0, 0, 1, 1, 2, 3, 7][r as usize % 8] {
+                    words.push(0x8000 | high);
+                }
+                // The time moves on (a step, a jump); or wraps, or goes back.
+                let step = match (r >> 3) % 64 {
+                    _ if odd == 1 => 0x900,
+                    _ if odd == 2 => 0xfff,
+                    0..=2 if high < 0xfff => 1,
+                    3 if high < 0x800 => 0x700,
+                    _ => 0,
+                };
+                if step > 0 {
+                    (high, low) = ((high + step) & 0xfff, 0);
+                    words.push(0x8000 | high);
+                }
+                // Rate counters and triggers.
+                if (r >> 9).is_multiple_of(16) {
+                    let n = 1 + (r >> 13) as usize % 9;
+                    let others = [0xe000, 0xf123, 0xf456, 0x7008, 0xa001];
+                    words.extend(others.iter().cycle().take(n));
+                }
+                // A time low, rising (or not).
+                if (r >> 17) % 8 < 6 || odd == 3 {
+                    low = if odd == 3 {
+                        (r >> 20) % 0x1000
+                    } else {
+                        (low + (r >> 20) % 4).min(0xfff)
+                    };
+                    words.push(0x6000 | low as u16);
+                }
+                // A row (outside the sensor, of exposure measurements), then columns or
+                // vectors (one across the sensor's edge).
+                let y = if odd == 4 { height } else { (r >> 38) % height };
+                words.push(if odd == 5 { 0x1000 } else { 0 } | y as u16);
+                let p = ((r >> 47) & 1) as u16;
+                for _ in 0..1 + (r >> 48) % 3 {
+                    let x = if odd == 6 {
+                        width
+                    } else {
+                        rand() % (width - 12)
+                    };
+                    if dense && x % 3 != 0 {
+                        let x = if odd == 7 { width - 5 } else { x };
+                        words.push(0x3000 | p << 11 | x as u16);
+                        let m = rand() as u16;
+                        words.push(if m & 1 == 0 {
+                            0x4000 | m >> 4
+                        } else {
+                            0x5000 | m >> 8
+                        });
+                    } else {
+                        words.push(0x2000 | p << 11 | x as u16);
+                    }
+                }
+                if odd == 8 {
+                    words.push(rand() as u16);
+                }
+            }
+            let chunk = [
+                1 << 18,
+                2 * BLOCK,
+                2 * BLOCK + 2,
+                100,
+                2 + rand() as usize % 5000,
+            ][round % 5];
+            let (_, err, .., (fast, exact)) = agree(&words, g, chunk, &format!("round {round}"));
+            if odds == 0 {
+                assert_eq!((err, exact), (None, 0), "round {round}: {fast} blocks fast");
             }
         }
     }
