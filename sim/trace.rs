@@ -24,12 +24,12 @@
 //!
 //! # Speed
 //!
-//! `cargo bench --bench trace` on the 2-core development VM (shared, so ranges over runs):
-//! EVT 3.0 of the real EVK4 file 50-62 M events/s (it is sparse: 3.85 words per event, so
-//! 200-240 M words/s, bound by the per-word dispatch, not by memory); a dense synthetic EVT 3.0
-//! stream 155-189 M events/s; `.dat` 140-205, EVT 2.0 200-300, AEDAT 4.0 11-13 (its file is
-//! mostly frame packets); framing 215-300 M events/s. A memcpy moves 15-16 GiB/s (read plus
-//! write) on the same machine.
+//! `cargo bench --bench trace` on the 2-core development VM (shared and noisy; one sitting):
+//! EVT 3.0 of the real EVK4 file 120 M events/s (it is sparse: 3.84 words per event, so
+//! 460 M words/s; the fast loop skips repeated TIME_HIGH and OTHERS words found by a
+//! vectorised pre-pass); a dense synthetic EVT 3.0 stream 197 M events/s; `.dat` 222,
+//! EVT 2.0 306, AEDAT 4.0 14 (its file is mostly frame packets); framing 318 M events/s. A
+//! memcpy moves 18.2 GiB/s (read plus write) on the same machine.
 //!
 //! # Frames
 //!
