@@ -368,19 +368,9 @@ impl PLayer {
     /// many rows of `f`, and no divisions (convolutions read [`Self::rf`]).
     #[inline]
     pub fn for_spans(&self, idx: usize, mut visit: impl FnMut(usize, usize, usize)) {
-        match &self.geo {
-            Geo::Conv { ow, .. } => {
-                let r = self.rf[idx];
-                let (mut pos, mut wb) = (r.pos as usize, r.w as usize);
-                for row in 0..r.rows {
-                    if row > 0 {
-                        pos += ow;
-                        wb -= self.rf_step;
-                    }
-                    visit(pos, r.n as usize, wb);
-                }
-            }
-            Geo::Linear { col } => visit(0, 1, col[idx] as usize * self.f),
+        let (pos, n, wb, rows, dpos, dw) = self.spans(idx);
+        for r in 0..rows {
+            visit(pos + r * dpos, n, wb - r * dw);
         }
     }
 
