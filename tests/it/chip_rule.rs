@@ -197,3 +197,53 @@ proptest! {
         check(&net, &counts(Shape::new(c, h, w), seed, 0.3, 3));
     }
 }
+
+/// A layer whose neurons are split over several cores (slots holding channel ranges of
+/// each position) computes the same as on one core: each slot integrates the same events,
+/// in the same order, into its own neurons.
+#[test]
+fn a_layer_split_over_cores_matches_one_core() {
+    use neurochip::engine::{GroupLayout, Layout};
+    let chip = chip::load("speck2f").unwrap();
+    let net = network(
+        "split",
+        Shape::new(2, 12, 12),
+        vec![layer(
+            "c1",
+            conv(5, 3, 1, Padding::Explicit([1, 1])),
+            msif(0.5),
+        )],
+        3,
+        |_, r| r.random_range(-0.4..0.9),
+    );
+    let frame = counts(Shape::new(2, 12, 12), 3, 0.3, 3);
+    let run = |npc: usize, cores: Vec<usize>| {
+        let layout = Layout {
+            groups: vec![GroupLayout {
+                layers: vec![0],
+                cores,
+                neurons_per_core: npc,
+            }],
+        };
+        let eng = Engine::new(&chip, &net, &layout, &RunOptions::default()).unwrap();
+        eng.simulate(&frame, true).unwrap().traces
+    };
+    let n = 5 * 12 * 12;
+    let one = run(n, vec![0]);
+    // 7 neurons short of a third: slot boundaries fall inside a position's channels.
+    let split = run(n / 3 - 7, vec![0, 1, 2, 3]);
+    assert_eq!(split, one);
+    assert!(one[0].spikes.iter().sum::<u64>() > 0);
+    let want = chip_reference(
+        Engine::new(
+            &chip,
+            &net,
+            &Layout::sequential(&chip, &net).unwrap(),
+            &RunOptions::default(),
+        )
+        .unwrap()
+        .hw(),
+        &frame,
+    );
+    assert_eq!(one, want);
+}
