@@ -285,42 +285,17 @@ impl PLayer {
     #[inline]
     pub fn for_targets(&self, idx: usize, mut visit: impl FnMut(usize, usize)) {
         match &self.geo {
-            Geo::Conv {
-                h,
-                w,
-                kh,
-                kw,
-                sh,
-                sw,
-                ph,
-                pw,
-                oh,
-                ow,
-                ..
+            &Geo::Conv {
+                kh, kw, sh, sw, ow, ..
             } => {
                 // Iterate the reached output rows and columns directly (two divisions per
                 // axis instead of one per kernel tap).
-                let Reach {
-                    c,
-                    t,
-                    u,
-                    oy_lo,
-                    oy_hi,
-                    ox_lo,
-                    ox_hi,
-                } = reach(
-                    idx,
-                    [*h, *w],
-                    [*kh, *kw],
-                    [*sh, *sw],
-                    [*ph, *pw],
-                    [*oh, *ow],
-                );
-                for oy in oy_lo..oy_hi {
-                    let ky = t - oy * sh;
-                    let row = (c * kh + ky) * kw;
-                    for ox in ox_lo..ox_hi {
-                        let kx = u - ox * sw;
+                let r = self.geo.reach(idx);
+                for oy in r.oy_lo..r.oy_hi {
+                    let ky = r.t - oy * sh;
+                    let row = (r.c * kh + ky) * kw;
+                    for ox in r.ox_lo..r.ox_hi {
+                        let kx = r.u - ox * sw;
                         visit(oy * ow + ox, (row + kx) * self.f);
                     }
                 }
@@ -394,46 +369,27 @@ impl PLayer {
     fn spans_calc(&self, idx: usize, mut visit: impl FnMut(usize, usize, usize)) {
         match &self.geo {
             Geo::Conv {
-                h,
-                w,
                 kh,
                 kw,
                 sh,
                 sw,
-                ph,
-                pw,
-                oh,
                 ow,
                 res,
+                ..
             } => {
-                let Reach {
-                    c,
-                    t,
-                    u,
-                    oy_lo,
-                    oy_hi,
-                    ox_lo,
-                    ox_hi,
-                } = reach(
-                    idx,
-                    [*h, *w],
-                    [*kh, *kw],
-                    [*sh, *sw],
-                    [*ph, *pw],
-                    [*oh, *ow],
-                );
-                if ox_lo >= ox_hi {
+                let r = self.geo.reach(idx);
+                if r.ox_lo >= r.ox_hi {
                     return;
                 }
                 // The first position meets the largest tap `kx0`; each next one the tap `sw`
                 // smaller, which is the next one in its residue group of `wspan`.
-                let kx0 = u - ox_lo * sw;
+                let kx0 = r.u - r.ox_lo * sw;
                 let (start, last) = res[kx0 % sw];
                 let col = start + (last - kx0) / sw;
-                let n = ox_hi - ox_lo;
-                for oy in oy_lo..oy_hi {
-                    let ky = t - oy * sh;
-                    visit(oy * ow + ox_lo, n, ((c * kh + ky) * kw + col) * self.f);
+                let n = r.ox_hi - r.ox_lo;
+                for oy in r.oy_lo..r.oy_hi {
+                    let ky = r.t - oy * sh;
+                    visit(oy * ow + r.ox_lo, n, ((r.c * kh + ky) * kw + col) * self.f);
                 }
             }
             Geo::Linear { col } => visit(0, 1, col[idx] as usize * self.f),
@@ -461,6 +417,7 @@ pub(crate) fn post_targets(hw: &HwLayer, f: usize, pos: usize, mut visit: impl F
 
 /// The output rows `oy_lo..oy_hi` and columns `ox_lo..ox_hi` a conv input position reaches,
 /// with its channel `c` and padded coordinates `(t, u)` (kernel tap = `t - oy * sh`).
+#[derive(Default)]
 struct Reach {
     c: usize,
     t: usize,
@@ -471,27 +428,39 @@ struct Reach {
     ox_hi: usize,
 }
 
-/// [`Reach`] of C-order input position `idx` of an `[h, w]` map.
-#[inline]
-fn reach(
-    idx: usize,
-    [h, w]: [usize; 2],
-    [kh, kw]: [usize; 2],
-    [sh, sw]: [usize; 2],
-    [ph, pw]: [usize; 2],
-    [oh, ow]: [usize; 2],
-) -> Reach {
-    let hw = h * w;
-    let (c, y, x) = (idx / hw, (idx % hw) / w, idx % w);
-    let (t, u) = (y + ph, x + pw);
-    Reach {
-        c,
-        t,
-        u,
-        oy_lo: (t + 1).saturating_sub(kh).div_ceil(sh),
-        oy_hi: (t / sh + 1).min(oh),
-        ox_lo: (u + 1).saturating_sub(kw).div_ceil(sw),
-        ox_hi: (u / sw + 1).min(ow),
+impl Geo {
+    /// [`Reach`] of C-order input position `idx` (convolutions; a linear layer reaches
+    /// everything and has no geometry, so it gets an empty reach).
+    #[inline]
+    fn reach(&self, idx: usize) -> Reach {
+        let &Geo::Conv {
+            h,
+            w,
+            kh,
+            kw,
+            sh,
+            sw,
+            ph,
+            pw,
+            oh,
+            ow,
+            ..
+        } = self
+        else {
+            return Reach::default();
+        };
+        let hw = h * w;
+        let (c, y, x) = (idx / hw, (idx % hw) / w, idx % w);
+        let (t, u) = (y + ph, x + pw);
+        Reach {
+            c,
+            t,
+            u,
+            oy_lo: (t + 1).saturating_sub(kh).div_ceil(sh),
+            oy_hi: (t / sh + 1).min(oh),
+            ox_lo: (u + 1).saturating_sub(kw).div_ceil(sw),
+            ox_hi: (u / sw + 1).min(ow),
+        }
     }
 }
 
