@@ -274,6 +274,9 @@ pub struct Engine {
     mesh: mesh::MeshModel,
     /// Per hardware layer, per slot: where its spikes go, with the mesh route.
     dests: Vec<Vec<Vec<Dest>>>,
+    /// Chip rule: whether a slot's output for a whole batch may be queued as one batch per
+    /// destination (see [`coalescible`]).
+    coalesce: bool,
     cores: Vec<usize>,
     model_seed: Option<u64>,
     warnings: Vec<String>,
@@ -287,6 +290,41 @@ struct Dest {
     layer: usize,
     slot: usize,
     path: mesh::Path,
+}
+
+/// Whether chip-rule output may travel coalesced: a slot's packets from one served batch go
+/// to each destination as one queued batch that lists each event's arrival, instead of one
+/// queued batch per event.
+///
+/// The destination starts each event no earlier than its arrival, so its own results are
+/// the same either way; what coalescing changes is when, in simulation order, a core
+/// serves its input relative to other cores. That is invisible exactly when every slot
+/// has one source (the frame for input layers) and a core of its own, and no mesh link
+/// carries packets from two source slots: then no core's input interleaves with another
+/// stream, and each link sees one sender's packets in that sender's order.
+fn coalescible(hw: &HwNet, prog: &[program::PLayer], dests: &[Vec<Vec<Dest>>]) -> bool {
+    let mut sources: Vec<Vec<usize>> = prog.iter().map(|p| vec![0; p.slots.len()]).collect();
+    for (l, h) in hw.layers.iter().enumerate() {
+        if h.inputs.is_empty() {
+            sources[l].iter_mut().for_each(|n| *n += 1);
+        }
+    }
+    let mut core_slots = std::collections::HashMap::new();
+    let mut link_sender = std::collections::HashMap::new();
+    for (l, p) in prog.iter().enumerate() {
+        for (s, slot) in p.slots.iter().enumerate() {
+            *core_slots.entry(slot.core).or_insert(0) += 1;
+            for d in &dests[l][s] {
+                sources[d.layer][d.slot] += 1;
+                for link in d.path.links() {
+                    if *link_sender.entry(link).or_insert((l, s)) != (l, s) {
+                        return false;
+                    }
+                }
+            }
+        }
+    }
+    core_slots.values().all(|&n| n == 1) && sources.iter().flatten().all(|&n| n == 1)
 }
 
 /// Run buffers kept between [`Engine::simulate`] calls: one per run in flight (a run takes one
@@ -424,7 +462,7 @@ impl Engine {
             ));
         }
         let mesh = mesh::MeshModel::new(&chip.mesh, ps(t.hop_ew_ns), ps(t.hop_ns_ns));
-        let dests = hw
+        let dests: Vec<Vec<Vec<Dest>>> = hw
             .layers
             .iter()
             .zip(&prog)
@@ -451,6 +489,7 @@ impl Engine {
                     .collect()
             })
             .collect();
+        let coalesce = mode == Mode::Chip && coalescible(&hw, &prog, &dests);
         Ok(Engine {
             chip: chip.clone(),
             hw,
@@ -462,6 +501,7 @@ impl Engine {
             tm,
             mesh,
             dests,
+            coalesce,
             cores,
             model_seed: net.seed,
             warnings,
@@ -569,5 +609,69 @@ mod tests {
             }
             assert_eq!(pooled(&eng), after_one, "{}", chip.name);
         }
+    }
+
+    /// The ball network on speck2f, with its layers on `cores` (one per layer; a layer given
+    /// two cores is split over them).
+    fn speck_ball(cores: &[&[usize]], opts: &RunOptions) -> Engine {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let chip = crate::chip::load_path(&root.join("chips/speck2f.toml")).unwrap();
+        let net = crate::model::load(&root.join("models/ball-dynapcnn.toml")).unwrap();
+        let mut layout = Layout::sequential(&chip, &net).unwrap();
+        for (g, c) in layout.groups.iter_mut().zip(cores) {
+            g.cores = c.to_vec();
+            // conv2 has 4 x 13 x 13 neurons: 400 per core splits it over two.
+            g.neurons_per_core = if c.len() > 1 { 400 } else { usize::MAX };
+        }
+        Engine::new(&chip, &net, &layout, opts).unwrap()
+    }
+
+    /// Coalesced chip-rule output (one queued batch per served batch and destination) gives
+    /// the same results, to the picosecond, as one queued batch per event; and the engine
+    /// coalesces only where that holds.
+    #[test]
+    fn coalesced_batches_change_nothing() {
+        let mut rng = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            rng
+        };
+        for (steps, spread_inputs) in [(1, false), (3, false), (2, true)] {
+            let opts = RunOptions {
+                steps,
+                spread_inputs,
+                ..RunOptions::default()
+            };
+            let mut eng = speck_ball(&[&[0], &[1], &[2], &[3]], &opts);
+            assert!(eng.coalesce);
+            for density in [3, 10, 40] {
+                // Counts of 1 to 3 per set pixel: several events per input position.
+                let data = (0..64 * 64)
+                    .map(|_| {
+                        let r = next();
+                        if r % 100 < density {
+                            1 + (r >> 32) as u32 % 3
+                        } else {
+                            0
+                        }
+                    })
+                    .collect();
+                let frame = Frame::new(eng.hw.input, data).unwrap();
+                eng.coalesce = true;
+                let a = eng.simulate(&frame, true).unwrap();
+                eng.coalesce = false;
+                let b = eng.simulate(&frame, true).unwrap();
+                assert_eq!(a.stats, b.stats, "steps {steps}, density {density}");
+                assert_eq!(a.traces, b.traces, "steps {steps}, density {density}");
+            }
+        }
+        let opts = RunOptions::default();
+        // Two slots feed fc1: its input interleaves two streams.
+        assert!(!speck_ball(&[&[0], &[1, 2], &[3], &[4]], &opts).coalesce);
+        // conv1 -> conv2 (cores 0 -> 2) and fc1 -> fc2 (1 -> 5) both cross node 1's east link.
+        assert!(!speck_ball(&[&[0], &[2], &[1], &[5]], &opts).coalesce);
+        assert!(speck_ball(&[&[0], &[2], &[1], &[4]], &opts).coalesce);
     }
 }

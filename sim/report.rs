@@ -37,6 +37,9 @@ pub struct LayerStat {
     pub counts: Counts,
     /// Service time summed over its cores, ps.
     pub busy_ps: u64,
+    /// When its cores last finished work for it, ps from the inference's start (0 if it
+    /// had none): how far behind the input each layer of a pipeline ends.
+    pub done_ps: u64,
 }
 
 /// One directed link's counts in one inference.
@@ -221,6 +224,10 @@ pub struct LayerReport {
     pub busy_us: f64,
     /// Busy time / (cores x run time).
     pub utilisation: f64,
+    /// Per inference only: when its cores last finished work for it, us from the
+    /// inference's start (0 if it had none).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub done_us: Option<f64>,
 }
 
 /// One core over the whole run.
@@ -411,6 +418,7 @@ pub fn build(meta: &ReportMeta<'_>, frames: &[FrameStats]) -> RunReport {
                     counts: Counts::default(),
                     busy_us: 0.0,
                     utilisation: 0.0,
+                    done_us: None,
                 });
             }
             layers[j].counts.add(&l.counts);
@@ -454,6 +462,7 @@ pub fn build(meta: &ReportMeta<'_>, frames: &[FrameStats]) -> RunReport {
                     counts: l.counts,
                     busy_us: busy,
                     utilisation: if denom > 0.0 { busy / denom } else { 0.0 },
+                    done_us: Some(ps_to_us(l.done_ps)),
                 }
             })
             .collect();

@@ -41,6 +41,13 @@ pub struct Path {
     ns: u64,
 }
 
+impl Path {
+    /// The links in order, as link indices.
+    pub fn links(&self) -> impl Iterator<Item = u32> + '_ {
+        self.links.iter().map(|&(l, _)| l)
+    }
+}
+
 /// Link state of one inference.
 #[derive(Debug, Clone)]
 pub struct MeshModel {

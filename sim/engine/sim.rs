@@ -23,6 +23,9 @@ enum Ev {
         layer: usize,
         slot: usize,
         events: Vec<Msg>,
+        /// Chip rule: runs of `events` that arrived together, `(arrival, end index)`;
+        /// empty when all arrived at the batch's time (see [`Sim::serve_chip`]).
+        groups: Vec<(Ps, u32)>,
     },
     /// A layer updates its neurons.
     Fire { layer: usize },
@@ -52,6 +55,8 @@ struct LayerState {
     fired: bool,
     slot_counts: Vec<Counts>,
     slot_busy: Vec<Ps>,
+    /// When the layer's cores last finished work for it.
+    done: Ps,
 }
 
 /// `v` as `vec![T::default(); n]`, in its own allocation.
@@ -98,7 +103,15 @@ impl LayerState {
         self.sources_left = 0;
         self.pending = 0;
         self.fired = false;
+        self.done = 0;
     }
+}
+
+/// A chip-rule slot's output for one destination, not yet queued (see [`Sim::emit`]).
+#[derive(Default)]
+struct Pending {
+    events: Vec<Msg>,
+    groups: Vec<(Ps, u32)>,
 }
 
 /// The buffers of a run, handed from one run of an engine to the next so that a frame does
@@ -112,14 +125,16 @@ pub(super) struct Scratch {
     spk: Vec<u32>,
     out: Vec<(u32, i32, u32)>,
     pool: Vec<Vec<Msg>>,
+    gpool: Vec<Vec<(Ps, u32)>>,
+    pend: Vec<Pending>,
     tg: Vec<(u32, u32)>,
 }
 
 #[cfg(test)]
 impl Scratch {
-    /// Recycled packet vectors held.
+    /// Recycled packet vectors and run lists held.
     pub(super) fn pooled(&self) -> usize {
-        self.pool.len()
+        self.pool.len() + self.gpool.len()
     }
 }
 
@@ -136,6 +151,10 @@ pub(super) struct Sim<'a> {
     out: Vec<(u32, i32, u32)>,
     /// Recycled batch vectors (saves an allocation per packet burst).
     pool: Vec<Vec<Msg>>,
+    /// Recycled run lists of coalesced batches.
+    gpool: Vec<Vec<(Ps, u32)>>,
+    /// Chip rule: per destination of the slot being served, its output not yet queued.
+    pend: Vec<Pending>,
     /// Scratch: the output rows one event reaches.
     tg: Vec<(u32, u32)>,
 }
@@ -237,6 +256,8 @@ impl<'a> Sim<'a> {
             spk,
             out,
             pool,
+            gpool,
+            pend,
             tg,
         } = scratch;
         q.clear();
@@ -263,6 +284,8 @@ impl<'a> Sim<'a> {
             spk,
             out,
             pool,
+            gpool,
+            pend,
             tg,
         }
     }
@@ -357,6 +380,7 @@ impl<'a> Sim<'a> {
                                     layer: l,
                                     slot: s,
                                     events,
+                                    groups: Vec::new(),
                                 },
                             );
                             self.ls[l].pending += 1;
@@ -374,6 +398,7 @@ impl<'a> Sim<'a> {
                             layer: l,
                             slot: s,
                             events,
+                            groups: Vec::new(),
                         },
                     );
                     self.ls[l].pending += 1;
@@ -392,16 +417,20 @@ impl<'a> Sim<'a> {
                 Ev::Batch {
                     layer,
                     slot,
-                    events,
+                    mut events,
+                    mut groups,
                 } => {
                     if self.eng.mode == Mode::Chip {
-                        self.serve_chip(t, layer, slot, &events);
+                        self.serve_chip(t, layer, slot, &events, &groups);
                     } else {
                         self.serve_acc(t, layer, slot, &events);
                     }
-                    let mut events = events;
                     events.clear();
                     self.pool.push(events);
+                    if groups.capacity() > 0 {
+                        groups.clear();
+                        self.gpool.push(groups);
+                    }
                 }
                 Ev::Fire { layer } => self.fire(t, layer),
             }
@@ -469,6 +498,8 @@ impl<'a> Sim<'a> {
         sc.synops += syn;
         sc.messages_in += packets;
         self.ls[l].slot_busy[s] += service;
+        let st = &mut self.ls[l];
+        st.done = st.done.max(self.cores[slot.core].busy_until);
         if eng.mode == Mode::Dataflow {
             self.ls[l].pending -= 1;
             self.check_ready(l, t);
@@ -476,7 +507,12 @@ impl<'a> Sim<'a> {
     }
 
     /// The chip rule: events served one by one, each neuron fires at most once per event.
-    fn serve_chip(&mut self, t: Ps, l: usize, s: usize, events: &[Msg]) {
+    ///
+    /// `groups` splits `events` into runs that arrived together, as `(arrival, end index)`;
+    /// empty means all of them arrived at `t`. The core starts a run no earlier than its
+    /// arrival, so serving several runs in one call gives what serving each as its own batch
+    /// gives (`coalescible` in `engine.rs` says when the engine hands them over that way).
+    fn serve_chip(&mut self, t: Ps, l: usize, s: usize, events: &[Msg], groups: &[(Ps, u32)]) {
         let eng = self.eng;
         let p = &eng.prog[l];
         let slot = p.slots[s];
@@ -484,56 +520,139 @@ impl<'a> Sim<'a> {
             return;
         };
         let tm = eng.tm;
-        let fan = eng.dests[l][s].len() as u64;
-        let mut clock = t.max(self.cores[slot.core].busy_until);
-        let begin = clock;
+        let dests = &eng.dests[l][s];
+        let fan = dests.len() as u64;
+        let mut clock = self.cores[slot.core].busy_until;
+        let mut busy = 0;
         let mut spk = std::mem::take(&mut self.spk);
         let mut tg = std::mem::take(&mut self.tg);
         let mut out: Vec<Msg> = self.pool.pop().unwrap_or_default();
         // Counted here and stored once per batch.
         let mut n = Counts::default();
-        for &(idx, val) in events {
-            for _ in 0..val.max(0) {
-                spk.clear();
-                let st = &mut self.ls[l];
-                let syn = chip_integrate(p, s, &mut st.v16, idx as usize, rule, &mut tg, &mut spk);
-                for &q in &spk {
-                    if let Some(n) = st.spikes.get_mut(q as usize) {
-                        *n += 1;
-                    }
-                    for &t in p.post_of(q as usize) {
-                        if let Some(n) = st.out_sum.get_mut(t as usize) {
+        let whole = [(t, events.len() as u32)];
+        let groups = if groups.is_empty() {
+            &whole[..]
+        } else {
+            groups
+        };
+        let mut from = 0;
+        for &(arrival, to) in groups {
+            clock = clock.max(arrival);
+            let begin = clock;
+            for &(idx, val) in &events[from..to as usize] {
+                for _ in 0..val.max(0) {
+                    spk.clear();
+                    let st = &mut self.ls[l];
+                    let syn =
+                        chip_integrate(p, s, &mut st.v16, idx as usize, rule, &mut tg, &mut spk);
+                    for &q in &spk {
+                        if let Some(n) = st.spikes.get_mut(q as usize) {
                             *n += 1;
                         }
-                        out.push((t, 1));
+                        for &t in p.post_of(q as usize) {
+                            if let Some(n) = st.out_sum.get_mut(t as usize) {
+                                *n += 1;
+                            }
+                            out.push((t, 1));
+                        }
                     }
-                }
-                let msgs = out.len() as u64 * fan;
-                clock += tm.msg_in
-                    + syn as u64 * tm.synop
-                    + spk.len() as u64 * tm.spike
-                    + msgs * tm.msg_out;
-                n.synops += syn as u64;
-                n.spikes += spk.len() as u64;
-                n.messages_in += 1;
-                if !out.is_empty() {
-                    let packets = out.len() as u64;
-                    let next = self.pool.pop().unwrap_or_default();
-                    self.send(l, s, clock, std::mem::replace(&mut out, next), packets);
+                    let msgs = out.len() as u64 * fan;
+                    clock += tm.msg_in
+                        + syn as u64 * tm.synop
+                        + spk.len() as u64 * tm.spike
+                        + msgs * tm.msg_out;
+                    n.synops += syn as u64;
+                    n.spikes += spk.len() as u64;
+                    n.messages_in += 1;
+                    if !out.is_empty() && fan > 0 {
+                        self.emit(l, s, clock, &out);
+                    }
+                    out.clear();
                 }
             }
+            busy += clock - begin;
+            from = to as usize;
         }
         n.neuron_updates = n.synops;
+        self.flush(l, s);
         let st = &mut self.ls[l];
         st.slot_counts[s].add(&n);
-        st.slot_busy[s] += clock - begin;
+        st.slot_busy[s] += busy;
+        if n.messages_in > 0 {
+            st.done = st.done.max(clock);
+        }
         self.spk = spk;
         self.tg = tg;
         self.pool.push(out);
         let c = &mut self.cores[slot.core];
-        c.busy_ps += clock - begin;
+        c.busy_ps += busy;
         c.busy_until = clock;
         c.used = true;
+    }
+
+    /// One chip-rule event's output `out` (one packet each) leaves slot `s` of layer `l` at
+    /// `depart`: each destination's route is charged now, in event order, and the packets
+    /// join that destination's pending batch, which [`Self::flush`] queues. Without
+    /// coalescing every event's packets are queued at once, as their own batch.
+    fn emit(&mut self, l: usize, s: usize, depart: Ps, out: &[Msg]) {
+        let eng = self.eng;
+        let packets = out.len() as u64;
+        let dests = &eng.dests[l][s];
+        if self.pend.len() < dests.len() {
+            self.pend.resize_with(dests.len(), Pending::default);
+        }
+        for (k, d) in dests.iter().enumerate() {
+            let r = self.mesh.send_path(&d.path, depart, packets);
+            let sc = &mut self.ls[l].slot_counts[s];
+            sc.messages_out += packets;
+            sc.hops_ew += r.hops_ew;
+            sc.hops_ns += r.hops_ns;
+            let pend = &mut self.pend[k];
+            if pend.events.capacity() == 0 {
+                pend.events = self.pool.pop().unwrap_or_default();
+            }
+            pend.events.extend_from_slice(out);
+            pend.groups.push((r.arrival, pend.events.len() as u32));
+            if !eng.coalesce {
+                self.flush_one(l, s, k);
+            }
+        }
+    }
+
+    /// Queues every destination's pending batch of slot `s` of layer `l`.
+    fn flush(&mut self, l: usize, s: usize) {
+        for k in 0..self.eng.dests[l][s].len().min(self.pend.len()) {
+            self.flush_one(l, s, k);
+        }
+    }
+
+    /// Queues the pending batch for destination `k` of slot `s` of layer `l`, if any, keyed
+    /// by its first run's arrival.
+    fn flush_one(&mut self, l: usize, s: usize, k: usize) {
+        let pend = &mut self.pend[k];
+        let Some(&(arrival, _)) = pend.groups.first() else {
+            return;
+        };
+        let events = std::mem::take(&mut pend.events);
+        // A batch of one run needs no run list: it all arrived at the batch's time.
+        let groups = if pend.groups.len() == 1 {
+            pend.groups.clear();
+            Vec::new()
+        } else {
+            let next = self.gpool.pop().unwrap_or_default();
+            std::mem::replace(&mut pend.groups, next)
+        };
+        let d = &self.eng.dests[l][s][k];
+        self.q.push(
+            arrival,
+            Phase::Deliver,
+            Ev::Batch {
+                layer: d.layer,
+                slot: d.slot,
+                events,
+                groups,
+            },
+        );
     }
 
     /// Sends `events` (standing for `packets` messages) from slot `s` of layer `l`, leaving
@@ -565,6 +684,7 @@ impl<'a> Sim<'a> {
                     layer: d.layer,
                     slot: d.slot,
                     events: batch,
+                    groups: Vec::new(),
                 },
             );
             if eng.mode == Mode::Dataflow {
@@ -736,6 +856,7 @@ impl<'a> Sim<'a> {
             let depart = self.cores[slot.core].busy_until;
             let st = &mut self.ls[l];
             st.slot_busy[s] += service;
+            st.done = st.done.max(depart);
             let sc = &mut st.slot_counts[s];
             sc.neuron_updates += n;
             sc.spikes += nspk;
@@ -789,6 +910,7 @@ impl<'a> Sim<'a> {
                 cores: ids,
                 counts: c,
                 busy_ps: busy,
+                done_ps: st.done,
             });
         }
         for k in &mut cores {
@@ -868,6 +990,8 @@ impl<'a> Sim<'a> {
             spk: self.spk,
             out: self.out,
             pool: self.pool,
+            gpool: self.gpool,
+            pend: self.pend,
             tg: self.tg,
         };
         (result, scratch)

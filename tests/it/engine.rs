@@ -188,6 +188,17 @@ fn burst_into_one_core_queues() {
     assert_eq!(r.latency_ps, (4 * 374 + 3 + 5 + 374) * 1000);
     assert_eq!(r.cores[0].busy_ps, (5 * 374 + 3) * 1000);
     assert_eq!(r.cores[0].counts.spikes, 1);
+    assert_eq!(r.layers[0].done_ps, (5 * 374 + 3) * 1000);
+    assert_eq!(r.layers[1].done_ps, r.latency_ps);
+    // Weight 1: every event fires. Core 0 takes 373 + 1 + 2 + 1 = 377 ns per event, core 1
+    // only 373 + 1 + 2 = 376 ns, so core 1 waits 1 ns for each next spike: its last one
+    // arrives at 5 x 377 + 5 ns and is served by 5 x 377 + 5 + 376 (not 382 + 5 x 376 ns,
+    // which serving the spikes back to back would give).
+    let eng = Engine::new(&chip, &relay(1.0), &layout, &RunOptions::default()).unwrap();
+    let r = eng.simulate(&burst, false).unwrap().stats;
+    assert_eq!(r.latency_ps, (5 * 377 + 5 + 376) * 1000);
+    assert_eq!(r.layers[1].busy_ps, 5 * 376 * 1000);
+    assert_eq!(r.layers[0].done_ps, 5 * 377 * 1000);
     // Spread over 1 ms instead, the events do not queue: the last one arrives at 800 us.
     // (The 4th, at 600 us, fires; its spike is long served by then.)
     let spread = RunOptions {
