@@ -220,34 +220,53 @@ impl Rule16 {
     /// index (plus `base`) of each neuron that fires to `spk`, in order. Same results as
     /// [`event`] per neuron.
     ///
-    /// `v` and `w` must hold `len` rounded up to [`LANES`]: every block is a whole vector,
-    /// lanes past `len` masked off and left as they were (no scalar tail). Each block is
-    /// updated branch-free; only a block with a spike goes back over its lanes.
+    /// `v` and `w` must hold `len` rounded up to [`LANES`]: the last, partial block is a
+    /// whole vector with the lanes past `len` masked off and left as they were (no scalar
+    /// tail). Each block is updated branch-free; only a block with a spike goes back over
+    /// its lanes.
     #[inline(always)]
     pub fn row(&self, v: &mut [i16], w: &[i16], len: usize, base: u32, spk: &mut Vec<u32>) {
-        let blocks = len.div_ceil(LANES);
-        // One bounds check for the whole row; the blocks below index within it.
-        let (v, w) = (&mut v[..blocks * LANES], &w[..blocks * LANES]);
-        for b in 0..blocks {
-            let o = b * LANES;
-            let live = &LIVE[(len - o).min(LANES)];
-            let x: &mut [i16; LANES] = (&mut v[o..o + LANES]).try_into().unwrap();
-            let wi: &[i16; LANES] = w[o..o + LANES].try_into().unwrap();
-            let mut y = [0i16; LANES];
-            let mut m = [0i16; LANES];
-            for k in 0..LANES {
-                let on = live[k];
-                let s = x[k].saturating_add(wi[k]);
-                let f = -((s >= self.thr[k]) as i16) & self.fire[k] & on;
-                let r = ((s & !f) | (s.wrapping_sub(self.sub[k]) & self.keep[k] & f))
-                    .max(self.min_v[k]);
-                y[k] = (r & on) | (x[k] & !on);
-                m[k] = f;
-            }
-            *x = y;
-            if m.iter().any(|&f| f != 0) {
-                spikes_of(&m, base + o as u32, spk);
-            }
+        let (full, tail) = (len / LANES, len % LANES);
+        let n = (full + (tail > 0) as usize) * LANES;
+        // One bounds check for the whole row; the blocks below iterate within it.
+        let (v, w) = (&mut v[..n], &w[..n]);
+        let mut vb = v.chunks_exact_mut(LANES);
+        let mut wb = w.chunks_exact(LANES);
+        let mut o = base;
+        // Whole blocks need no lane mask: the compiler drops the all-ones masking.
+        for (x, wi) in (&mut vb).zip(&mut wb).take(full) {
+            self.block(x, wi, &LIVE[LANES], o, spk);
+            o += LANES as u32;
+        }
+        if let (Some(x), Some(wi)) = (vb.next(), wb.next()) {
+            self.block(x, wi, &LIVE[tail], o, spk);
+        }
+    }
+
+    /// The rule on one block of [`LANES`] neurons, lanes where `live` is 0 left as they
+    /// were; the firing ones are pushed as `base + lane`.
+    #[inline(always)]
+    fn block(&self, x: &mut [i16], w: &[i16], live: &[i16; LANES], base: u32, spk: &mut Vec<u32>) {
+        let (Ok(x), Ok(wi)) = (
+            <&mut [i16; LANES]>::try_from(x),
+            <&[i16; LANES]>::try_from(w),
+        ) else {
+            return;
+        };
+        let mut y = [0i16; LANES];
+        let mut m = [0i16; LANES];
+        for k in 0..LANES {
+            let on = live[k];
+            let s = x[k].saturating_add(wi[k]);
+            let f = -((s >= self.thr[k]) as i16) & self.fire[k] & on;
+            let r =
+                ((s & !f) | (s.wrapping_sub(self.sub[k]) & self.keep[k] & f)).max(self.min_v[k]);
+            y[k] = (r & on) | (x[k] & !on);
+            m[k] = f;
+        }
+        *x = y;
+        if m.iter().any(|&f| f != 0) {
+            spikes_of(&m, base, spk);
         }
     }
 }
