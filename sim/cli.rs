@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 pub mod map;
 pub mod run;
 pub mod trace;
+pub mod train;
 
 /// What a subcommand concluded, mapped to the exit code by `main`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -37,6 +38,8 @@ pub enum Command {
     Trace(trace::TraceArgs),
     /// Synthesise table-tennis ball flights as events with ground truth.
     Synth(trace::SynthArgs),
+    /// Train the ball detector's weights on a recording with ground truth.
+    Train(train::TrainArgs),
 }
 
 pub fn dispatch(cli: Cli) -> anyhow::Result<Outcome> {
@@ -47,5 +50,6 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<Outcome> {
         Command::Compare(a) => run::run_compare(a),
         Command::Trace(a) => trace::run_trace(a),
         Command::Synth(a) => trace::run_synth(a),
+        Command::Train(a) => train::run_train(a),
     }
 }

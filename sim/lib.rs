@@ -26,3 +26,4 @@ pub mod model;
 pub mod neuron;
 pub mod report;
 pub mod trace;
+pub mod train;

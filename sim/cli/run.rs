@@ -235,6 +235,59 @@ pub fn load_inputs(
     Ok(out)
 }
 
+/// Training examples from a recording and its ground truth: the ROI frames [`load_inputs`]
+/// cuts (the ROI following the truth), each with the ball centre in frame pixels. Frames
+/// whose centre lies outside the ROI are left out.
+pub fn training_samples(
+    input: &Path,
+    gt: &Path,
+    max_frames: usize,
+    shape: Shape,
+) -> anyhow::Result<Vec<neurochip::train::Sample>> {
+    let inputs = load_inputs(input, Some(gt), max_frames, shape)?;
+    let truth = Truth::load(&resolve_model(gt))?;
+    let size = (shape.w as f64, shape.h as f64);
+    Ok(inputs
+        .iter()
+        .filter_map(|inp| {
+            let (ox, oy) = inp.origin?;
+            let (gx, gy) = truth.at(inp.t_start_us? + 500)?;
+            let (x, y) = (gx - ox as f64, gy - oy as f64);
+            ((0.0..size.0).contains(&x) && (0.0..size.1).contains(&y)).then(|| {
+                neurochip::train::Sample {
+                    input: inp.frame.data.iter().map(|&v| v as f32).collect(),
+                    target: [x as f32, y as f32],
+                }
+            })
+        })
+        .collect())
+}
+
+/// Mean detection error, px, of `net` simulated on `chip` over a recording with ground truth
+/// (`None` when the chip rejects the network or no frame had a decoded output).
+pub fn simulated_error_px(
+    chip: &ChipSpec,
+    net: &Network,
+    input: &Path,
+    gt: &Path,
+    max_frames: usize,
+    rule: DynapRule,
+) -> anyhow::Result<Option<f64>> {
+    let inputs = load_inputs(input, Some(gt), max_frames, net.input)?;
+    let truth = Truth::load(&resolve_model(gt))?;
+    let o = simulate(
+        chip,
+        net,
+        &inputs,
+        Some(&truth),
+        None,
+        rule,
+        AkidaMode::AllNps,
+        0,
+    )?;
+    Ok(o.detection.and_then(|d| d.mean_error_px))
+}
+
 fn load_npy(path: &Path, shape: Shape) -> anyhow::Result<Vec<Input>> {
     let f = std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
     let npy = npyz::NpyFile::new(std::io::BufReader::new(f))

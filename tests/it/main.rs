@@ -10,3 +10,4 @@ mod nets;
 mod nir;
 mod run_cli;
 mod trace;
+mod train;

@@ -1,0 +1,243 @@
+//! `neurochip train`: train the ball detector's weights on a recording with ground truth,
+//! then check them on the simulated chip.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use serde::Serialize;
+
+use super::map::{load_chip, load_model, resolve_model};
+use super::run::{simulated_error_px, training_samples, DEFAULT_GT, DEFAULT_TRACE};
+use super::Outcome;
+use neurochip::engine::DynapRule;
+use neurochip::trace::synth::{self, SynthConfig};
+use neurochip::train::{self, EpochStat, TrainConfig, Trainer};
+
+/// Arguments of `neurochip train`.
+#[derive(Debug, clap::Args)]
+pub struct TrainArgs {
+    /// Model file (an IF network such as the DynapCNN ball model); its weights, or its seeded
+    /// random ones, are the starting point.
+    #[arg(long, default_value = "models/ball-dynapcnn.toml")]
+    pub model: PathBuf,
+    /// Training recording. Default: a synthetic rally made for training (seed 1, 20 s,
+    /// 24 flights), never the shipped test rally.
+    #[arg(long)]
+    pub input: Option<PathBuf>,
+    /// Ground truth of the training recording; default: INPUT with `_gt.csv`.
+    #[arg(long)]
+    pub gt: Option<PathBuf>,
+    /// Validation recording, with `--val-gt` (default: the shipped rally and its truth).
+    #[arg(long, default_value = DEFAULT_TRACE)]
+    pub val: PathBuf,
+    /// Ground truth of the validation recording.
+    #[arg(long, default_value = DEFAULT_GT)]
+    pub val_gt: PathBuf,
+    /// Most frames to take from each recording.
+    #[arg(long, default_value_t = 20_000)]
+    pub frames: usize,
+    /// Passes over the training set.
+    #[arg(long, default_value_t = 10)]
+    pub epochs: usize,
+    /// Samples per gradient step.
+    #[arg(long, default_value_t = 32)]
+    pub batch: usize,
+    /// Adam learning rate.
+    #[arg(long, default_value_t = 2e-3)]
+    pub lr: f32,
+    /// Shuffling seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Chip the trained network is checked on (detection error with both DynapCNN rules).
+    #[arg(long, default_value = "speck2f")]
+    pub chip: String,
+    /// Output weights (`.npz`, arrays `<layer>.weight` / `<layer>.bias`).
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Worker threads (the weights are identical for any count).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// What `train --json` prints.
+#[derive(Debug, Serialize)]
+struct TrainReport {
+    model: String,
+    train_input: String,
+    train_samples: usize,
+    val_samples: usize,
+    config: TrainConfig,
+    epochs: Vec<EpochStat>,
+    /// Float network (what one sinabs step computes, before quantisation) on the validation set.
+    val_error_px: Option<f64>,
+    chip: String,
+    /// Detection error on the simulated chip, sinabs's time-stepped rule.
+    chip_sinabs_error_px: Option<f64>,
+    /// The same with the chip's own event-driven rule.
+    chip_rule_error_px: Option<f64>,
+    weights: String,
+}
+
+/// A synthetic training rally in the temporary directory, removed when dropped.
+struct TempRally {
+    events: PathBuf,
+    gt: PathBuf,
+}
+
+impl TempRally {
+    fn make() -> anyhow::Result<TempRally> {
+        let dir = std::env::temp_dir();
+        let stem = format!("neurochip-train-{}", std::process::id());
+        let r = TempRally {
+            events: dir.join(format!("{stem}.raw")),
+            gt: dir.join(format!("{stem}_gt.csv")),
+        };
+        // The shipped rally's settings, another seed and longer: the same kind of scene,
+        // none of its frames.
+        let cfg = SynthConfig {
+            seed: 1,
+            duration_us: 20_000_000,
+            flights: 24,
+            clutter: 2,
+            shot_noise_hz: 0.03,
+            leak_hz: 0.03,
+            ..SynthConfig::default()
+        };
+        let create = |p: &Path| {
+            std::fs::File::create(p)
+                .map(std::io::BufWriter::new)
+                .with_context(|| format!("cannot create {}", p.display()))
+        };
+        synth::generate(&cfg, create(&r.events)?, create(&r.gt)?)
+            .with_context(|| format!("writing {}", r.events.display()))?;
+        Ok(r)
+    }
+}
+
+impl Drop for TempRally {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.events);
+        let _ = std::fs::remove_file(&self.gt);
+    }
+}
+
+fn gt_beside(input: &Path) -> PathBuf {
+    let stem = input
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    input.with_file_name(format!("{stem}_gt.csv"))
+}
+
+pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
+    if let Some(n) = a.threads {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n.max(1))
+            .build_global()
+            .ok();
+    }
+    anyhow::ensure!(a.epochs >= 1, "--epochs must be at least 1");
+    anyhow::ensure!(a.batch >= 1, "--batch must be at least 1");
+    anyhow::ensure!(
+        a.lr.is_finite() && a.lr > 0.0,
+        "--lr must be a positive number"
+    );
+    let chip = load_chip(&a.chip)?;
+    let mut net = load_model(&a.model)?;
+    let mut trainer = Trainer::new(&net).with_context(|| {
+        format!(
+            "cannot train `{}` ({})",
+            net.name,
+            resolve_model(&a.model).display()
+        )
+    })?;
+    let temp;
+    let (input, gt) = match &a.input {
+        Some(i) => (
+            i.clone(),
+            a.gt.clone().unwrap_or_else(|| gt_beside(&resolve_model(i))),
+        ),
+        None => {
+            if !a.json {
+                eprintln!("synthesising a 20 s training rally (seed 1) ...");
+            }
+            temp = TempRally::make()?;
+            (temp.events.clone(), temp.gt.clone())
+        }
+    };
+    let frames = a.frames.max(1);
+    let samples = training_samples(&input, &gt, frames, net.input)?;
+    anyhow::ensure!(
+        !samples.is_empty(),
+        "{}: no frame shows the ball inside its ROI",
+        input.display()
+    );
+    let val = training_samples(&a.val, &a.val_gt, frames, net.input)?;
+    let cfg = TrainConfig {
+        epochs: a.epochs,
+        batch: a.batch,
+        lr: a.lr,
+        seed: a.seed,
+        ..TrainConfig::default()
+    };
+    if !a.json {
+        println!(
+            "training {} on {} frames of {} ({} validation frames of {})",
+            net.name,
+            samples.len(),
+            input.display(),
+            val.len(),
+            a.val.display()
+        );
+    }
+    let json = a.json;
+    let epochs = trainer.fit(&samples, &val, &cfg, |e| {
+        if !json {
+            let v = e
+                .val_error_px
+                .map(|v| format!("{v:8.2}"))
+                .unwrap_or_else(|| "       -".into());
+            println!(
+                "  epoch {:3}  loss {:9.5}  train error {:7.2} px  validation error {v} px",
+                e.epoch, e.loss, e.train_error_px
+            );
+        }
+    })?;
+    trainer.store(&mut net);
+    train::save_npz(&net, &a.output)?;
+    let sinabs = simulated_error_px(&chip, &net, &a.val, &a.val_gt, frames, DynapRule::Sinabs)?;
+    let chip_rule = simulated_error_px(&chip, &net, &a.val, &a.val_gt, frames, DynapRule::Chip)?;
+    let report = TrainReport {
+        model: net.name.clone(),
+        train_input: input.display().to_string(),
+        train_samples: samples.len(),
+        val_samples: val.len(),
+        config: cfg,
+        val_error_px: epochs.last().and_then(|e| e.val_error_px),
+        epochs,
+        chip: chip.name.clone(),
+        chip_sinabs_error_px: sinabs,
+        chip_rule_error_px: chip_rule,
+        weights: a.output.display().to_string(),
+    };
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        let px = |v: Option<f64>| {
+            v.map(|v| format!("{v:.2} px"))
+                .unwrap_or_else(|| "n/a".into())
+        };
+        println!("weights written to {}", a.output.display());
+        println!(
+            "validation detection error: float network {}, {} sinabs rule {}, chip rule {}",
+            px(report.val_error_px),
+            report.chip,
+            px(sinabs),
+            px(chip_rule)
+        );
+    }
+    Ok(Outcome::Ok)
+}

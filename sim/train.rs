@@ -1,0 +1,825 @@
+//! Training the ball detector: the float network that one step of sinabs computes, trained
+//! by backpropagation with the seed paper's MSE loss.
+//!
+//! A multi-spike IF layer run for one step from rest emits `floor(max(z, 0) / threshold)`
+//! spikes (at most one without multi-spike), average pooling is the mean of a window, and
+//! the ball models read out an x population and a y population. So the network trains as a
+//! quantised-ReLU network whose floor passes its gradient straight through (1 / threshold
+//! where `z > 0`), against Gaussian bumps centred on the ball's position in the frame.
+//! Only the IF (DynapCNN / Speck) variant trains here: Loihi's LIF over 20 steps and Akida's
+//! quantisation-aware training are their vendors' own procedures.
+//!
+//! Deterministic: samples are shuffled by a seeded ChaCha stream, per-sample gradients are
+//! computed in parallel but summed in sample order, so a run gives bit-identical weights
+//! whatever the thread count.
+
+use std::path::Path;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::model::{Network, Neuron, Op, PoolKind, Shape};
+
+/// A training example: a frame (C x H x W, C order) and the ball centre in frame pixels
+/// (`x` right, `y` down; pixel `i` covers `[i, i + 1)`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sample {
+    /// Input values (event counts).
+    pub input: Vec<f32>,
+    /// Ball centre `[x, y]`.
+    pub target: [f32; 2],
+}
+
+/// Training settings.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TrainConfig {
+    /// Passes over the training set.
+    pub epochs: usize,
+    /// Samples per gradient step.
+    pub batch: usize,
+    /// Adam learning rate.
+    pub lr: f32,
+    /// Seed of the shuffling.
+    pub seed: u64,
+    /// Width (standard deviation) of the target bumps, px.
+    pub sigma_px: f32,
+    /// Height of the target bumps, spikes.
+    pub peak: f32,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            epochs: 10,
+            batch: 32,
+            lr: 2e-3,
+            seed: 0,
+            sigma_px: 1.5,
+            peak: 4.0,
+        }
+    }
+}
+
+/// One epoch's figures.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EpochStat {
+    /// Epoch number, from 1.
+    pub epoch: usize,
+    /// Mean loss over the epoch's batches (weights changing as it goes).
+    pub loss: f64,
+    /// Mean pixel error of the float network on the training set after the epoch.
+    pub train_error_px: f64,
+    /// The same on the validation set, if one was given.
+    pub val_error_px: Option<f64>,
+}
+
+/// Why a network cannot be trained here.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// A layer this trainer has no gradient for.
+    #[error("layer `{layer}`: {reason}")]
+    Unsupported {
+        /// Layer name.
+        layer: String,
+        /// What is missing.
+        reason: String,
+    },
+    /// Unusable training data.
+    #[error("{0}")]
+    Data(String),
+    /// Writing the weights failed.
+    #[error("{file}: {reason}")]
+    Io {
+        /// The file.
+        file: std::path::PathBuf,
+        /// The error.
+        reason: String,
+    },
+}
+
+/// The activation after a layer.
+#[derive(Debug, Clone, Copy)]
+enum Act {
+    Linear,
+    /// Spikes of one step: `floor(z / thr)` (multi-spike) or `z >= thr`, for `z > 0`.
+    If {
+        thr: f32,
+        multi: bool,
+    },
+}
+
+impl Act {
+    fn apply(self, z: f32) -> f32 {
+        match self {
+            Act::Linear => z,
+            Act::If { thr, multi: true } => (z.max(0.0) / thr).floor(),
+            Act::If { thr, multi: false } => (z >= thr) as u8 as f32,
+        }
+    }
+
+    /// The surrogate gradient: straight through the floor (`1 / thr`) above zero, and an
+    /// exponential tail `exp(z / thr) / thr` below it, so that a silent neuron (or a layer
+    /// whose input is all silent) still learns; a zero gradient there leaves a randomly
+    /// initialised network dead from its first layer on.
+    fn grad(self, z: f32) -> f32 {
+        match self {
+            Act::Linear => 1.0,
+            Act::If { thr, .. } => {
+                if z > 0.0 {
+                    1.0 / thr
+                } else {
+                    (z / thr).exp() / thr
+                }
+            }
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+enum Step {
+    Conv {
+        k: [usize; 2],
+        s: [usize; 2],
+        p: [usize; 2],
+    },
+    Linear,
+    Pool {
+        k: [usize; 2],
+        s: [usize; 2],
+        p: [usize; 2],
+        avg: bool,
+    },
+    Flatten,
+}
+
+/// One layer of the chain, with where its parameters sit in the flat parameter vector.
+#[derive(Debug, Clone)]
+struct Stage {
+    layer: usize,
+    step: Step,
+    act: Act,
+    input: Shape,
+    output: Shape,
+    /// Offset and length of the weights, then of the bias (length 0 without one).
+    w: (usize, usize),
+    b: (usize, usize),
+}
+
+/// The network as a chain of differentiable stages over one flat parameter vector.
+#[derive(Debug, Clone)]
+pub struct Trainer {
+    stages: Vec<Stage>,
+    params: Vec<f32>,
+    out: Shape,
+}
+
+fn unsupported(net: &Network, l: usize, reason: impl Into<String>) -> TrainError {
+    TrainError::Unsupported {
+        layer: net.layers[l].name.clone(),
+        reason: reason.into(),
+    }
+}
+
+impl Trainer {
+    /// Compiles `net`; its current weights are the starting point.
+    pub fn new(net: &Network) -> Result<Trainer, TrainError> {
+        let mut stages = Vec::new();
+        let mut params = Vec::new();
+        for (l, layer) in net.layers.iter().enumerate() {
+            let chained = if l == 0 {
+                layer.inputs.is_empty()
+            } else {
+                layer.inputs == [l - 1]
+            };
+            if !chained {
+                return Err(unsupported(
+                    net,
+                    l,
+                    "the trainer runs chains only (each layer reads the one before)",
+                ));
+            }
+            let pads = |p: &crate::model::Padding, k: [usize; 2], s: [usize; 2]| {
+                [
+                    p.before_after(0, layer.in_shape.h, k[0], s[0]).0,
+                    p.before_after(1, layer.in_shape.w, k[1], s[1]).0,
+                ]
+            };
+            let step = match &layer.op {
+                Op::Conv2d(c) => {
+                    if c.groups != 1 || c.dilation != [1, 1] {
+                        return Err(unsupported(net, l, "grouped or dilated convolution"));
+                    }
+                    Step::Conv {
+                        k: c.kernel,
+                        s: c.stride,
+                        p: pads(&c.padding, c.kernel, c.stride),
+                    }
+                }
+                Op::Linear(_) => Step::Linear,
+                Op::Flatten => Step::Flatten,
+                Op::Pool(p) if p.kind != PoolKind::Max => Step::Pool {
+                    k: p.kernel,
+                    s: p.stride,
+                    p: pads(&p.padding, p.kernel, p.stride),
+                    avg: p.kind == PoolKind::Avg,
+                },
+                _ => {
+                    return Err(unsupported(
+                        net,
+                        l,
+                        format!("no gradient for `{}` layers", layer.kind()),
+                    ))
+                }
+            };
+            let act = match &layer.neuron {
+                Neuron::None => Act::Linear,
+                Neuron::If {
+                    threshold,
+                    multi_spike,
+                    ..
+                } => Act::If {
+                    thr: *threshold as f32,
+                    multi: *multi_spike,
+                },
+                other => {
+                    return Err(unsupported(
+                        net,
+                        l,
+                        format!(
+                            "`{}` neurons train with their vendor's tools; this trainer runs IF networks",
+                            other.kind()
+                        ),
+                    ))
+                }
+            };
+            let (mut w, mut b) = ((params.len(), 0), (params.len(), 0));
+            if let Some(t) = &layer.weight {
+                w = (params.len(), t.data.len());
+                params.extend_from_slice(&t.data);
+                b = (params.len(), 0);
+                if let Some(bias) = &layer.bias {
+                    b = (params.len(), bias.len());
+                    params.extend_from_slice(bias);
+                }
+            }
+            stages.push(Stage {
+                layer: l,
+                step,
+                act,
+                input: layer.in_shape,
+                output: layer.out_shape,
+                w,
+                b,
+            });
+        }
+        let out = stages
+            .last()
+            .map(|s| s.output)
+            .ok_or_else(|| TrainError::Data("the network has no layers".into()))?;
+        if out.len() % 2 != 0 {
+            return Err(TrainError::Data(format!(
+                "the output has {} values: an x and a y population need an even count",
+                out.len()
+            )));
+        }
+        Ok(Trainer {
+            stages,
+            params,
+            out,
+        })
+    }
+
+    /// Writes the trained parameters back into `net`'s layers.
+    pub fn store(&self, net: &mut Network) {
+        for st in &self.stages {
+            let layer = &mut net.layers[st.layer];
+            if let Some(t) = &mut layer.weight {
+                t.data
+                    .copy_from_slice(&self.params[st.w.0..st.w.0 + st.w.1]);
+            }
+            if let Some(b) = &mut layer.bias {
+                b.copy_from_slice(&self.params[st.b.0..st.b.0 + st.b.1]);
+            }
+        }
+    }
+
+    /// The output values (spike counts) for one input.
+    pub fn predict(&self, input: &[f32]) -> Vec<f32> {
+        let (acts, _) = self.forward(input);
+        acts.last().cloned().unwrap_or_default()
+    }
+
+    /// Pixel error of the decoded output (argmax of each population, pixel centres) against
+    /// the sample's target.
+    pub fn error_px(&self, s: &Sample) -> f64 {
+        let out = self.predict(&s.input);
+        let (x, y) = decode(&out);
+        ((x + 0.5 - s.target[0]) as f64).hypot((y + 0.5 - s.target[1]) as f64)
+    }
+
+    /// Mean pixel error over `samples` (0 for none).
+    pub fn mean_error_px(&self, samples: &[Sample]) -> f64 {
+        if samples.is_empty() {
+            return 0.0;
+        }
+        let errs: Vec<f64> = samples.par_iter().map(|s| self.error_px(s)).collect();
+        errs.iter().sum::<f64>() / samples.len() as f64
+    }
+
+    /// Activations after each stage (input first) and the pre-activations of each stage.
+    fn forward(&self, input: &[f32]) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
+        let mut acts = vec![input.to_vec()];
+        let mut pre = Vec::with_capacity(self.stages.len());
+        for st in &self.stages {
+            let x = &acts[acts.len() - 1];
+            let mut z = vec![0f32; st.output.len()];
+            let w = &self.params[st.w.0..st.w.0 + st.w.1];
+            match st.step {
+                Step::Conv { k, s, p } => conv_fwd(st.input, st.output, k, s, p, w, x, &mut z),
+                Step::Linear => {
+                    let n = x.len();
+                    for (o, zo) in z.iter_mut().enumerate() {
+                        *zo = w[o * n..(o + 1) * n]
+                            .iter()
+                            .zip(x)
+                            .map(|(a, b)| a * b)
+                            .sum();
+                    }
+                }
+                Step::Pool { k, s, p, avg } => pool(st.input, st.output, k, s, p, avg, x, &mut z),
+                Step::Flatten => z.copy_from_slice(x),
+            }
+            if st.b.1 > 0 {
+                let b = &self.params[st.b.0..st.b.0 + st.b.1];
+                let per = st.output.h * st.output.w;
+                for (i, zi) in z.iter_mut().enumerate() {
+                    *zi += b[i / per];
+                }
+            }
+            let a = z.iter().map(|&v| st.act.apply(v)).collect();
+            pre.push(z);
+            acts.push(a);
+        }
+        (acts, pre)
+    }
+
+    /// Every weight and bias, layer by layer (PyTorch layouts, weights before bias).
+    pub fn params(&self) -> &[f32] {
+        &self.params
+    }
+
+    /// See [`Self::params`].
+    pub fn params_mut(&mut self) -> &mut [f32] {
+        &mut self.params
+    }
+
+    /// One sample's loss (mean squared error against the target bumps) and its gradient
+    /// with respect to [`Self::params`] (surrogate gradients through the spikes).
+    pub fn gradient(&self, s: &Sample, cfg: &TrainConfig) -> (f64, Vec<f32>) {
+        let (acts, pre) = self.forward(&s.input);
+        let out = &acts[acts.len() - 1];
+        let target = bumps(self.out.len(), s.target, cfg);
+        let n = out.len() as f32;
+        let mut loss = 0f64;
+        let mut g: Vec<f32> = out
+            .iter()
+            .zip(&target)
+            .map(|(&a, &t)| {
+                loss += ((a - t) as f64).powi(2);
+                2.0 * (a - t) / n
+            })
+            .collect();
+        let mut grad = vec![0f32; self.params.len()];
+        for (i, st) in self.stages.iter().enumerate().rev() {
+            let gz: Vec<f32> = g
+                .iter()
+                .zip(&pre[i])
+                .map(|(&gv, &z)| gv * st.act.grad(z))
+                .collect();
+            let x = &acts[i];
+            let w = &self.params[st.w.0..st.w.0 + st.w.1];
+            let need_dx = i > 0;
+            let mut dx = vec![0f32; if need_dx { x.len() } else { 0 }];
+            {
+                let gw = &mut grad[st.w.0..st.w.0 + st.w.1];
+                match st.step {
+                    Step::Conv { k, s, p } => {
+                        conv_bwd(st.input, st.output, k, s, p, w, x, &gz, gw, &mut dx)
+                    }
+                    Step::Linear => {
+                        let nin = x.len();
+                        for (o, &go) in gz.iter().enumerate() {
+                            if go == 0.0 {
+                                continue;
+                            }
+                            let row = o * nin..(o + 1) * nin;
+                            for (gwj, &xj) in gw[row.clone()].iter_mut().zip(x) {
+                                *gwj += go * xj;
+                            }
+                            if need_dx {
+                                for (d, &wj) in dx.iter_mut().zip(&w[row]) {
+                                    *d += go * wj;
+                                }
+                            }
+                        }
+                    }
+                    Step::Pool { k, s, p, avg } => {
+                        if need_dx {
+                            pool_bwd(st.input, st.output, k, s, p, avg, &gz, &mut dx)
+                        }
+                    }
+                    Step::Flatten => {
+                        if need_dx {
+                            dx.copy_from_slice(&gz)
+                        }
+                    }
+                }
+            }
+            if st.b.1 > 0 {
+                let per = st.output.h * st.output.w;
+                let gb = &mut grad[st.b.0..st.b.0 + st.b.1];
+                for (j, &v) in gz.iter().enumerate() {
+                    gb[j / per] += v;
+                }
+            }
+            g = dx;
+        }
+        (loss / n as f64, grad)
+    }
+
+    /// Trains on `train` for `cfg.epochs` epochs with Adam, reporting each epoch (and the
+    /// error on `val`, when given) to `progress`.
+    pub fn fit(
+        &mut self,
+        train: &[Sample],
+        val: &[Sample],
+        cfg: &TrainConfig,
+        mut progress: impl FnMut(&EpochStat),
+    ) -> Result<Vec<EpochStat>, TrainError> {
+        let want = self.stages[0].input.len();
+        if train.is_empty() {
+            return Err(TrainError::Data("no training samples".into()));
+        }
+        if let Some(s) = train.iter().chain(val).find(|s| s.input.len() != want) {
+            return Err(TrainError::Data(format!(
+                "a sample has {} input values, the network reads {want}",
+                s.input.len()
+            )));
+        }
+        if cfg.batch == 0 || cfg.lr.is_nan() || cfg.lr <= 0.0 {
+            return Err(TrainError::Data(
+                "batch must be at least 1 and the learning rate positive".into(),
+            ));
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+        let mut order: Vec<usize> = (0..train.len()).collect();
+        let (mut m, mut v) = (vec![0f32; self.params.len()], vec![0f32; self.params.len()]);
+        let (b1, b2, eps) = (0.9f32, 0.999f32, 1e-8f32);
+        let mut t = 0i32;
+        let mut stats = Vec::new();
+        for epoch in 1..=cfg.epochs {
+            shuffle(&mut order, &mut rng);
+            let mut loss_sum = 0f64;
+            let mut batches = 0usize;
+            for chunk in order.chunks(cfg.batch) {
+                let per: Vec<(f64, Vec<f32>)> = chunk
+                    .par_iter()
+                    .map(|&i| self.gradient(&train[i], cfg))
+                    .collect();
+                // Summed in sample order: the same bits for any thread count.
+                let mut grad = vec![0f32; self.params.len()];
+                let mut loss = 0f64;
+                for (l, g) in &per {
+                    loss += l;
+                    for (a, &b) in grad.iter_mut().zip(g) {
+                        *a += b;
+                    }
+                }
+                let scale = 1.0 / chunk.len() as f32;
+                t += 1;
+                let (c1, c2) = (1.0 - b1.powi(t), 1.0 - b2.powi(t));
+                for (((p, g), m), v) in self
+                    .params
+                    .iter_mut()
+                    .zip(&grad)
+                    .zip(m.iter_mut())
+                    .zip(v.iter_mut())
+                {
+                    let g = g * scale;
+                    *m = b1 * *m + (1.0 - b1) * g;
+                    *v = b2 * *v + (1.0 - b2) * g * g;
+                    *p -= cfg.lr * (*m / c1) / ((*v / c2).sqrt() + eps);
+                }
+                loss_sum += loss / chunk.len() as f64;
+                batches += 1;
+            }
+            let stat = EpochStat {
+                epoch,
+                loss: loss_sum / batches.max(1) as f64,
+                train_error_px: self.mean_error_px(train),
+                val_error_px: (!val.is_empty()).then(|| self.mean_error_px(val)),
+            };
+            progress(&stat);
+            stats.push(stat);
+        }
+        if self.params.iter().any(|p| !p.is_finite()) {
+            return Err(TrainError::Data(
+                "training diverged (a weight is not finite): lower the learning rate".into(),
+            ));
+        }
+        Ok(stats)
+    }
+}
+
+/// Argmax (first maximum) of the x half and the y half of an output.
+fn decode(out: &[f32]) -> (f32, f32) {
+    let argmax = |v: &[f32]| {
+        v.iter()
+            .enumerate()
+            .fold((0usize, f32::NEG_INFINITY), |best, (i, &x)| {
+                if x > best.1 {
+                    (i, x)
+                } else {
+                    best
+                }
+            })
+            .0 as f32
+    };
+    let (a, b) = out.split_at(out.len() / 2);
+    (argmax(a), argmax(b))
+}
+
+/// The training target: a Gaussian bump of height `peak` centred on the ball in each
+/// population (index `i` stands for pixel centre `i + 0.5`).
+fn bumps(n: usize, target: [f32; 2], cfg: &TrainConfig) -> Vec<f32> {
+    let half = n / 2;
+    let s2 = 2.0 * cfg.sigma_px.max(1e-3).powi(2);
+    (0..n)
+        .map(|i| {
+            let (c, j) = if i < half {
+                (target[0], i)
+            } else {
+                (target[1], i - half)
+            };
+            cfg.peak * (-(j as f32 + 0.5 - c).powi(2) / s2).exp()
+        })
+        .collect()
+}
+
+/// Fisher-Yates with a seeded stream.
+fn shuffle(v: &mut [usize], rng: &mut ChaCha8Rng) {
+    use rand::RngExt;
+    for i in (1..v.len()).rev() {
+        let j = rng.random_range(0..=i);
+        v.swap(i, j);
+    }
+}
+
+/// For output coordinate `o` along an axis with stride `s` and padding `p`, the input
+/// coordinate of tap `k`, if inside `0..n`.
+#[inline]
+fn tap(o: usize, s: usize, p: usize, k: usize, n: usize) -> Option<usize> {
+    (o * s + k).checked_sub(p).filter(|&i| i < n)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn conv_fwd(
+    i: Shape,
+    o: Shape,
+    k: [usize; 2],
+    s: [usize; 2],
+    p: [usize; 2],
+    w: &[f32],
+    x: &[f32],
+    z: &mut [f32],
+) {
+    // Scattered from the non-zero inputs: event frames and spike maps are sparse.
+    for c in 0..i.c {
+        for iy in 0..i.h {
+            for ix in 0..i.w {
+                let v = x[(c * i.h + iy) * i.w + ix];
+                if v == 0.0 {
+                    continue;
+                }
+                for ky in 0..k[0] {
+                    let Some(oy) = out_of(iy, ky, s[0], p[0], o.h) else {
+                        continue;
+                    };
+                    for kx in 0..k[1] {
+                        let Some(ox) = out_of(ix, kx, s[1], p[1], o.w) else {
+                            continue;
+                        };
+                        for f in 0..o.c {
+                            z[(f * o.h + oy) * o.w + ox] +=
+                                v * w[((f * i.c + c) * k[0] + ky) * k[1] + kx];
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The output coordinate whose tap `k` reads input coordinate `i`, if any.
+#[inline]
+fn out_of(i: usize, k: usize, s: usize, p: usize, n: usize) -> Option<usize> {
+    let t = (i + p).checked_sub(k)?;
+    (t % s == 0 && t / s < n).then_some(t / s)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn conv_bwd(
+    i: Shape,
+    o: Shape,
+    k: [usize; 2],
+    s: [usize; 2],
+    p: [usize; 2],
+    w: &[f32],
+    x: &[f32],
+    gz: &[f32],
+    gw: &mut [f32],
+    dx: &mut [f32],
+) {
+    let need_dx = !dx.is_empty();
+    for f in 0..o.c {
+        for oy in 0..o.h {
+            for ox in 0..o.w {
+                let g = gz[(f * o.h + oy) * o.w + ox];
+                if g == 0.0 {
+                    continue;
+                }
+                for c in 0..i.c {
+                    for ky in 0..k[0] {
+                        let Some(iy) = tap(oy, s[0], p[0], ky, i.h) else {
+                            continue;
+                        };
+                        for kx in 0..k[1] {
+                            let Some(ix) = tap(ox, s[1], p[1], kx, i.w) else {
+                                continue;
+                            };
+                            let xi = (c * i.h + iy) * i.w + ix;
+                            let wi = ((f * i.c + c) * k[0] + ky) * k[1] + kx;
+                            gw[wi] += g * x[xi];
+                            if need_dx {
+                                dx[xi] += g * w[wi];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn pool(
+    i: Shape,
+    o: Shape,
+    k: [usize; 2],
+    s: [usize; 2],
+    p: [usize; 2],
+    avg: bool,
+    x: &[f32],
+    z: &mut [f32],
+) {
+    // PyTorch's default counts the padding: an average always divides by the window.
+    let div = if avg { (k[0] * k[1]) as f32 } else { 1.0 };
+    for c in 0..o.c {
+        for oy in 0..o.h {
+            for ox in 0..o.w {
+                let mut sum = 0.0;
+                for ky in 0..k[0] {
+                    let Some(iy) = tap(oy, s[0], p[0], ky, i.h) else {
+                        continue;
+                    };
+                    for kx in 0..k[1] {
+                        if let Some(ix) = tap(ox, s[1], p[1], kx, i.w) {
+                            sum += x[(c * i.h + iy) * i.w + ix];
+                        }
+                    }
+                }
+                z[(c * o.h + oy) * o.w + ox] = sum / div;
+            }
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn pool_bwd(
+    i: Shape,
+    o: Shape,
+    k: [usize; 2],
+    s: [usize; 2],
+    p: [usize; 2],
+    avg: bool,
+    gz: &[f32],
+    dx: &mut [f32],
+) {
+    let div = if avg { (k[0] * k[1]) as f32 } else { 1.0 };
+    for c in 0..o.c {
+        for oy in 0..o.h {
+            for ox in 0..o.w {
+                let g = gz[(c * o.h + oy) * o.w + ox] / div;
+                if g == 0.0 {
+                    continue;
+                }
+                for ky in 0..k[0] {
+                    let Some(iy) = tap(oy, s[0], p[0], ky, i.h) else {
+                        continue;
+                    };
+                    for kx in 0..k[1] {
+                        if let Some(ix) = tap(ox, s[1], p[1], kx, i.w) {
+                            dx[(c * i.h + iy) * i.w + ix] += g;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Writes `net`'s weights as an `.npz` archive in PyTorch `state_dict` naming
+/// (`<layer>.weight`, `<layer>.bias`), which a model's `[weights] file` reads back.
+pub fn save_npz(net: &Network, path: &Path) -> Result<(), TrainError> {
+    use npyz::WriterBuilder;
+    let io = |e: std::io::Error| TrainError::Io {
+        file: path.to_path_buf(),
+        reason: e.to_string(),
+    };
+    let mut npz = npyz::npz::NpzWriter::create(path).map_err(io)?;
+    for layer in &net.layers {
+        let arrays = layer
+            .weight
+            .as_ref()
+            .map(|t| (format!("{}.weight", layer.name), t.shape.clone(), &t.data))
+            .into_iter()
+            .chain(
+                layer
+                    .bias
+                    .as_ref()
+                    .map(|b| (format!("{}.bias", layer.name), vec![b.len()], b)),
+            );
+        for (name, shape, data) in arrays {
+            let shape: Vec<u64> = shape.iter().map(|&d| d as u64).collect();
+            let mut w = npz
+                .array::<f32>(&name, Default::default())
+                .map_err(io)?
+                .default_dtype()
+                .shape(&shape)
+                .begin_nd()
+                .map_err(io)?;
+            w.extend(data.iter().copied()).map_err(io)?;
+            w.finish().map_err(io)?;
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn conv_scatter_equals_gather() {
+        let (i, o) = (Shape::new(2, 7, 6), Shape::new(3, 3, 3));
+        let (k, s, p) = ([3, 2], [2, 2], [1, 0]);
+        let w: Vec<f32> = (0..3 * 2 * 3 * 2)
+            .map(|j| (j as f32 * 0.37).sin())
+            .collect();
+        let x: Vec<f32> = (0..i.len()).map(|j| (j % 3) as f32).collect();
+        let mut z = vec![0.0; o.len()];
+        conv_fwd(i, o, k, s, p, &w, &x, &mut z);
+        for f in 0..o.c {
+            for oy in 0..o.h {
+                for ox in 0..o.w {
+                    let mut want = 0.0;
+                    for c in 0..i.c {
+                        for ky in 0..k[0] {
+                            for kx in 0..k[1] {
+                                if let (Some(iy), Some(ix)) =
+                                    (tap(oy, s[0], p[0], ky, i.h), tap(ox, s[1], p[1], kx, i.w))
+                                {
+                                    want += w[((f * 2 + c) * 3 + ky) * 2 + kx]
+                                        * x[(c * i.h + iy) * i.w + ix];
+                                }
+                            }
+                        }
+                    }
+                    let got = z[(f * o.h + oy) * o.w + ox];
+                    assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn bumps_peak_at_the_ball() {
+        let cfg = TrainConfig::default();
+        let t = bumps(128, [10.5, 40.5], &cfg);
+        assert_eq!(decode(&t), (10.0, 40.0));
+        assert!((t[10] - cfg.peak).abs() < 1e-6);
+        assert!((t[64 + 40] - cfg.peak).abs() < 1e-6);
+    }
+}

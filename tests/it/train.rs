@@ -1,0 +1,224 @@
+//! Training: gradients against finite differences, that training learns, determinism over
+//! thread counts, the weights file, and refusals.
+
+use neurochip::model::{Network, Neuron, Op, Padding, PoolKind, Shape};
+use neurochip::train::{save_npz, Sample, TrainConfig, Trainer};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::common::{neurochip, root, tempdir};
+use super::nets::{conv, layer, linear, msif, network, pool};
+
+/// conv (with bias) -> pool -> flatten -> linear (with bias), no neurons: a network whose
+/// loss is quadratic in each parameter, so central differences are exact but for rounding.
+fn linear_net(stride: usize, pad: usize, kind: PoolKind) -> Network {
+    let mut c = conv(2, 3, stride, Padding::Explicit([pad, pad]));
+    if let Op::Conv2d(cv) = &mut c {
+        cv.bias = true;
+    }
+    let layers = vec![
+        layer("c", c, Neuron::None),
+        layer("p", pool(kind, 2, Padding::Explicit([0, 0])), Neuron::None),
+        layer("f", Op::Flatten, Neuron::None),
+        layer("l", linear(6), Neuron::None),
+    ];
+    let mut net = network("lin", Shape::new(1, 9, 9), layers, 3, |_, r| {
+        r.random_range(-0.5..0.5)
+    });
+    net.layers[0].bias = Some(vec![0.1, -0.2]);
+    if let Op::Linear(l) = &mut net.layers[3].op {
+        l.bias = true;
+    }
+    net.layers[3].bias = Some((0..6).map(|i| i as f32 * 0.05).collect());
+    net
+}
+
+#[test]
+fn gradient_matches_finite_differences() {
+    let cfg = TrainConfig {
+        peak: 1.0,
+        ..TrainConfig::default()
+    };
+    for (stride, pad, kind) in [(2, 1, PoolKind::Avg), (1, 0, PoolKind::Sum)] {
+        let net = linear_net(stride, pad, kind);
+        let mut t = Trainer::new(&net).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let s = Sample {
+            input: (0..81).map(|_| rng.random_range(0.0..2.0)).collect(),
+            target: [1.2, 2.0],
+        };
+        let (_, grad) = t.gradient(&s, &cfg);
+        let eps = 1e-2f32;
+        for (i, &g) in grad.iter().enumerate() {
+            let p0 = t.params()[i];
+            t.params_mut()[i] = p0 + eps;
+            let up = t.gradient(&s, &cfg).0;
+            t.params_mut()[i] = p0 - eps;
+            let down = t.gradient(&s, &cfg).0;
+            t.params_mut()[i] = p0;
+            let fd = ((up - down) / (2.0 * eps as f64)) as f32;
+            assert!(
+                (fd - g).abs() <= 1e-3 * fd.abs().max(1e-2),
+                "stride {stride} param {i}: backprop {g} vs finite difference {fd}"
+            );
+        }
+    }
+}
+
+/// 16 x 16 frames with a 3 x 3 blob, its centre the target.
+fn blobs(n: usize, seed: u64) -> Vec<Sample> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..n)
+        .map(|_| {
+            let (cx, cy) = (rng.random_range(2..14usize), rng.random_range(2..14usize));
+            let mut input = vec![0f32; 256];
+            for y in cy - 1..=cy + 1 {
+                for x in cx - 1..=cx + 1 {
+                    input[y * 16 + x] = 1.0;
+                }
+            }
+            Sample {
+                input,
+                target: [cx as f32 + 0.5, cy as f32 + 0.5],
+            }
+        })
+        .collect()
+}
+
+/// conv 4 3x3 -> IF -> avg pool 2 -> flatten -> linear 32 (16 x, 16 y) -> IF.
+fn blob_net() -> Network {
+    let layers = vec![
+        layer("c", conv(4, 3, 1, Padding::Explicit([1, 1])), msif(1.0)),
+        layer(
+            "p",
+            pool(PoolKind::Avg, 2, Padding::Explicit([0, 0])),
+            Neuron::None,
+        ),
+        layer("f", Op::Flatten, Neuron::None),
+        layer("l", linear(32), msif(1.0)),
+    ];
+    network("blob", Shape::new(1, 16, 16), layers, 5, |i, r| {
+        let b = if i == 0 { 0.6 } else { 0.15 };
+        r.random_range(-b..b)
+    })
+}
+
+fn fit(threads: usize, samples: &[Sample], val: &[Sample]) -> (Vec<f32>, f64, f64) {
+    let cfg = TrainConfig {
+        epochs: 8,
+        batch: 16,
+        lr: 1e-2,
+        ..TrainConfig::default()
+    };
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap();
+    pool.install(|| {
+        let mut t = Trainer::new(&blob_net()).unwrap();
+        let before = t.mean_error_px(val);
+        let stats = t.fit(samples, val, &cfg, |_| {}).unwrap();
+        assert_eq!(stats.len(), 8);
+        assert!(stats[7].loss < stats[0].loss, "{stats:?}");
+        (t.params().to_vec(), before, stats[7].val_error_px.unwrap())
+    })
+}
+
+#[test]
+fn training_learns_and_is_identical_for_any_thread_count() {
+    let (train, val) = (blobs(400, 1), blobs(100, 2));
+    let (p1, before, after) = fit(1, &train, &val);
+    // Untrained, the guess is about half the frame off; trained, within a pixel.
+    assert!(before > 4.0, "untrained error {before}");
+    assert!(after < 1.0, "trained error {after} (untrained {before})");
+    let (p3, _, _) = fit(3, &train, &val);
+    assert!(
+        p1.iter().zip(&p3).all(|(a, b)| a.to_bits() == b.to_bits()),
+        "weights differ between 1 and 3 threads"
+    );
+}
+
+#[test]
+fn weights_file_round_trips_through_a_model() {
+    let d = tempdir("train-npz");
+    let src = std::fs::read_to_string(root().join("models/ball-dynapcnn.toml")).unwrap();
+    let net = neurochip::model::load(&root().join("models/ball-dynapcnn.toml")).unwrap();
+    let mut t = Trainer::new(&net).unwrap();
+    for (i, p) in t.params_mut().iter_mut().enumerate() {
+        *p = (i as f32 * 0.001).sin();
+    }
+    let mut trained = net.clone();
+    t.store(&mut trained);
+    save_npz(&trained, &d.join("w.npz")).unwrap();
+    let toml = src.replace("[weights]\nseed = 1", "[weights]\nfile = \"w.npz\"");
+    assert_ne!(toml, src);
+    std::fs::write(d.join("m.toml"), toml).unwrap();
+    let back = neurochip::model::load(&d.join("m.toml")).unwrap();
+    for (a, b) in trained.layers.iter().zip(&back.layers) {
+        assert_eq!(a.weight, b.weight, "layer {}", a.name);
+    }
+}
+
+#[test]
+fn only_if_chains_train() {
+    let net = neurochip::model::load(&root().join("models/ball-loihi2.toml")).unwrap();
+    let e = Trainer::new(&net).unwrap_err().to_string();
+    assert!(e.contains("lif") && e.contains("layer `"), "{e}");
+    let mut t = Trainer::new(&blob_net()).unwrap();
+    let short = [Sample {
+        input: vec![0.0; 10],
+        target: [0.0, 0.0],
+    }];
+    let e = t
+        .fit(&short, &[], &TrainConfig::default(), |_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("10 input values") && e.contains("256"), "{e}");
+    let r = neurochip(&["train", "--model", "models/ball-loihi2.toml", "-o", "x.npz"]);
+    assert_eq!(r.code, 2, "{}", r.stderr);
+    assert!(r.stderr.contains("lif"), "{}", r.stderr);
+}
+
+#[test]
+fn train_cli_writes_weights_and_checks_them_on_the_chip() {
+    let d = tempdir("train-cli");
+    let rec = d.join("t.raw");
+    let r = neurochip(&[
+        "synth",
+        "-o",
+        rec.to_str().unwrap(),
+        "--duration-s",
+        "0.6",
+        "--flights",
+        "1",
+        "--seed",
+        "5",
+    ]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let gt = d.join("t_gt.csv");
+    let out = d.join("w.npz");
+    let r = neurochip(&[
+        "train",
+        "--input",
+        rec.to_str().unwrap(),
+        "--val",
+        rec.to_str().unwrap(),
+        "--val-gt",
+        gt.to_str().unwrap(),
+        "--epochs",
+        "2",
+        "--frames",
+        "150",
+        "-o",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let j: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
+    assert_eq!(j["epochs"].as_array().unwrap().len(), 2);
+    assert!(j["train_samples"].as_u64().unwrap() > 50, "{j}");
+    for k in ["val_error_px", "chip_sinabs_error_px", "chip_rule_error_px"] {
+        assert!(j[k].as_f64().is_some_and(|v| v.is_finite()), "{k}: {j}");
+    }
+    assert!(out.exists());
+}
