@@ -11,7 +11,7 @@ use neurochip::model;
 
 /// The shipped ball models and the chip each was designed for: the default job.
 pub const DEFAULT_PAIRS: &[(&str, &str)] = &[
-    ("speck2f", "models/ball-dynapcnn.toml"),
+    ("speck2f", "models/ball-dynapcnn-trained.toml"),
     ("akd1000", "models/ball-akida.toml"),
     ("loihi2", "models/ball-loihi2.toml"),
 ];

@@ -28,7 +28,7 @@ pub struct RunArgs {
     #[arg(long, default_value = "speck2f")]
     pub chip: String,
     /// Model file.
-    #[arg(long, default_value = "models/ball-dynapcnn.toml")]
+    #[arg(long, default_value = "models/ball-dynapcnn-trained.toml")]
     pub model: PathBuf,
     /// Input: a `.npy` binary frame (H x W) or frame sequence (N x H x W), or an event
     /// recording (`.raw`, `.dat`, `.csv`, `.aedat4`) cut into 1 ms ROI frames.
@@ -739,7 +739,7 @@ pub fn run_compare(a: CompareArgs) -> anyhow::Result<Outcome> {
             );
         }
         println!("paper: Ziegler et al., Tables II-III (inference time on chip; power measured or from specs).");
-        println!("The models carry seeded random weights, not the paper's trained ones: activity, and so time and energy, differ.");
+        println!("speck2f runs neurochip's trained DynapCNN weights (models/ball-dynapcnn-trained.toml); the Akida and Loihi 2 models carry seeded random weights, not the paper's trained ones: their activity, and so time and energy, differ.");
     }
     Ok(if rows.iter().all(|r| r.ok) {
         Outcome::Ok

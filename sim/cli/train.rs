@@ -73,6 +73,9 @@ struct TrainReport {
     epochs: Vec<EpochStat>,
     /// Float network (what one sinabs step computes, before quantisation) on the validation set.
     val_error_px: Option<f64>,
+    /// The baseline to beat: always answering the ROI's centre. The ROI follows the ball
+    /// (its last known position, as in the paper), so the ball is never far from it.
+    center_guess_error_px: Option<f64>,
     chip: String,
     /// Detection error on the simulated chip, sinabs's time-stepped rule.
     chip_sinabs_error_px: Option<f64>,
@@ -80,6 +83,10 @@ struct TrainReport {
     chip_rule_error_px: Option<f64>,
     weights: String,
 }
+
+/// `neurochip synth` arguments that make the default training rally (see [`TempRally`]).
+const SYNTH_ARGS: &str =
+    "--seed 1 --duration-s 20 --flights 24 --clutter 2 --shot-noise-hz 0.03 --leak-hz 0.03";
 
 /// A synthetic training rally in the temporary directory, removed when dropped.
 struct TempRally {
@@ -122,6 +129,22 @@ impl Drop for TempRally {
         let _ = std::fs::remove_file(&self.events);
         let _ = std::fs::remove_file(&self.gt);
     }
+}
+
+/// Mean error of always answering the frame's centre.
+fn center_guess(
+    samples: &[neurochip::train::Sample],
+    shape: neurochip::model::Shape,
+) -> Option<f64> {
+    let (cx, cy) = (shape.w as f64 / 2.0, shape.h as f64 / 2.0);
+    let n = samples.len();
+    (n > 0).then(|| {
+        samples
+            .iter()
+            .map(|s| (s.target[0] as f64 - cx).hypot(s.target[1] as f64 - cy))
+            .sum::<f64>()
+            / n as f64
+    })
 }
 
 fn gt_beside(input: &Path) -> PathBuf {
@@ -212,11 +235,15 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
     let chip_rule = simulated_error_px(&chip, &net, &a.val, &a.val_gt, frames, DynapRule::Chip)?;
     let report = TrainReport {
         model: net.name.clone(),
-        train_input: input.display().to_string(),
+        train_input: match &a.input {
+            Some(_) => input.display().to_string(),
+            None => format!("synthetic: neurochip synth {SYNTH_ARGS}"),
+        },
         train_samples: samples.len(),
         val_samples: val.len(),
         config: cfg,
         val_error_px: epochs.last().and_then(|e| e.val_error_px),
+        center_guess_error_px: center_guess(&val, net.input),
         epochs,
         chip: chip.name.clone(),
         chip_sinabs_error_px: sinabs,
@@ -232,11 +259,12 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
         };
         println!("weights written to {}", a.output.display());
         println!(
-            "validation detection error: float network {}, {} sinabs rule {}, chip rule {}",
+            "validation detection error: float network {}, {} sinabs rule {}, chip rule {} (answering the ROI centre: {})",
             px(report.val_error_px),
             report.chip,
             px(sinabs),
-            px(chip_rule)
+            px(chip_rule),
+            px(report.center_guess_error_px)
         );
     }
     Ok(Outcome::Ok)

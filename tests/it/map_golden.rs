@@ -134,7 +134,7 @@ fn default_job_maps_all_three_ball_models() {
     let r = neurochip(&["map"]);
     assert_eq!(r.code, 0, "{}{}", r.stdout, r.stderr);
     for m in [
-        "ball-dynapcnn on speck2f: maps",
+        "ball-dynapcnn-trained on speck2f: maps",
         "ball-akida on akd1000 (mode all-nps): maps",
         "ball-loihi2 on loihi2: maps",
     ] {
