@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 pub mod map;
 pub mod run;
 pub mod trace;
+pub mod track;
 pub mod train;
 
 /// What a subcommand concluded, mapped to the exit code by `main`.
@@ -40,6 +41,8 @@ pub enum Command {
     Synth(trace::SynthArgs),
     /// Train the ball detector's weights on a recording with ground truth.
     Train(train::TrainArgs),
+    /// The paper's experiment, closed loop: the ROI follows each simulated chip's answers.
+    Track(track::TrackArgs),
 }
 
 pub fn dispatch(cli: Cli) -> anyhow::Result<Outcome> {
@@ -51,5 +54,6 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<Outcome> {
         Command::Trace(a) => trace::run_trace(a),
         Command::Synth(a) => trace::run_synth(a),
         Command::Train(a) => train::run_train(a),
+        Command::Track(a) => track::run_track(a),
     }
 }

@@ -26,4 +26,5 @@ pub mod model;
 pub mod neuron;
 pub mod report;
 pub mod trace;
+pub mod track;
 pub mod train;

@@ -51,6 +51,7 @@ pub mod evt21;
 pub mod evt3;
 pub mod framing;
 pub mod synth;
+pub mod truth;
 pub mod writer;
 
 /// One change-detection event.

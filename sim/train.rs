@@ -749,6 +749,9 @@ pub fn save_npz(net: &Network, path: &Path) -> Result<(), TrainError> {
         reason: e.to_string(),
     };
     let mut npz = npyz::npz::NpzWriter::create(path).map_err(io)?;
+    // The zip format's epoch rather than the clock: the same weights, the same bytes.
+    let fixed_time =
+        zip::write::FileOptions::default().last_modified_time(zip::DateTime::default());
     for layer in &net.layers {
         let arrays = layer
             .weight
@@ -764,7 +767,7 @@ pub fn save_npz(net: &Network, path: &Path) -> Result<(), TrainError> {
         for (name, shape, data) in arrays {
             let shape: Vec<u64> = shape.iter().map(|&d| d as u64).collect();
             let mut w = npz
-                .array::<f32>(&name, Default::default())
+                .array::<f32>(&name, fixed_time)
                 .map_err(io)?
                 .default_dtype()
                 .shape(&shape)

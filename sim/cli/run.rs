@@ -14,6 +14,7 @@ use neurochip::model::{Network, Shape};
 use neurochip::neuron::hardware_groups;
 use neurochip::report::RunReport;
 use neurochip::trace::framing::{Framer, FramerConfig, Tracker};
+use neurochip::trace::truth::GroundTruth;
 use neurochip::trace::{OpenOptions, Reader};
 
 /// The shipped trace the default job runs on, and its ground truth.
@@ -89,46 +90,9 @@ pub struct Input {
     pub t_start_us: Option<u64>,
 }
 
-/// Ground-truth ball centres, one row per millisecond.
-struct Truth {
-    rows: Vec<(u64, f64, f64, bool)>,
-}
-
-impl Truth {
-    fn load(path: &Path) -> anyhow::Result<Truth> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("cannot read {}", path.display()))?;
-        let mut rows = Vec::new();
-        for (n, line) in text.lines().enumerate().skip(1) {
-            let f: Vec<&str> = line.split(',').collect();
-            let bad = || {
-                anyhow::anyhow!(
-                    "{}:{}: expected t_us,x_px,y_px,radius_px,visible,...",
-                    path.display(),
-                    n + 1
-                )
-            };
-            if f.len() < 5 {
-                return Err(bad());
-            }
-            let t: u64 = f[0].trim().parse().map_err(|_| bad())?;
-            let x: f64 = f[1].trim().parse().map_err(|_| bad())?;
-            let y: f64 = f[2].trim().parse().map_err(|_| bad())?;
-            rows.push((t, x, y, f[4].trim() == "1"));
-        }
-        Ok(Truth { rows })
-    }
-
-    /// The visible ball centre nearest to time `t`.
-    fn at(&self, t: u64) -> Option<(f64, f64)> {
-        let i = self.rows.partition_point(|r| r.0 < t);
-        let near = [i.checked_sub(1), Some(i)]
-            .into_iter()
-            .flatten()
-            .filter_map(|j| self.rows.get(j))
-            .min_by_key(|r| r.0.abs_diff(t))?;
-        (near.3 && near.0.abs_diff(t) <= 1000).then_some((near.1, near.2))
-    }
+/// Reads a ground-truth CSV, errors naming the file and line.
+fn load_truth(path: &Path) -> anyhow::Result<GroundTruth> {
+    Ok(GroundTruth::load(path)?)
 }
 
 fn default_gt(input: &Path, gt: &Option<PathBuf>) -> Option<PathBuf> {
@@ -170,15 +134,11 @@ pub fn load_inputs(
             .with_context(|| format!("cannot read ground truth {}", p.display()))?,
         None => Tracker::Centroid,
     };
-    let truth = gt.map(Truth::load).transpose()?;
+    let truth = gt.map(load_truth).transpose()?;
     let start = truth
         .as_ref()
-        .and_then(|t| {
-            t.rows
-                .iter()
-                .find(|r| r.3)
-                .map(|r| (r.1 as f32, r.2 as f32))
-        })
+        .and_then(|t| t.first_visible())
+        .map(|(x, y)| (x as f32, y as f32))
         .unwrap_or((g.width as f32 / 2.0, g.height as f32 / 2.0));
     // With ground truth, only windows where the ball is in view are inferences worth
     // running (the paper's test frames all show the ball).
@@ -245,7 +205,7 @@ pub fn training_samples(
     shape: Shape,
 ) -> anyhow::Result<Vec<neurochip::train::Sample>> {
     let inputs = load_inputs(input, Some(gt), max_frames, shape)?;
-    let truth = Truth::load(&resolve_model(gt))?;
+    let truth = load_truth(&resolve_model(gt))?;
     let size = (shape.w as f64, shape.h as f64);
     Ok(inputs
         .iter()
@@ -274,7 +234,7 @@ pub fn simulated_error_px(
     rule: DynapRule,
 ) -> anyhow::Result<Option<f64>> {
     let inputs = load_inputs(input, Some(gt), max_frames, net.input)?;
-    let truth = Truth::load(&resolve_model(gt))?;
+    let truth = load_truth(&resolve_model(gt))?;
     let o = simulate(
         chip,
         net,
@@ -432,7 +392,7 @@ pub struct Detection {
     pub errors_px: Vec<Option<f64>>,
 }
 
-fn detection(inputs: &[Input], report: &RunReport, truth: &Truth) -> Detection {
+fn detection(inputs: &[Input], report: &RunReport, truth: &GroundTruth) -> Detection {
     let errors: Vec<Option<f64>> = inputs
         .iter()
         .zip(&report.inferences)
@@ -467,7 +427,7 @@ fn simulate(
     chip: &ChipSpec,
     net: &Network,
     inputs: &[Input],
-    truth: Option<&Truth>,
+    truth: Option<&GroundTruth>,
     steps: Option<usize>,
     rule: DynapRule,
     mode: AkidaMode,
@@ -509,7 +469,7 @@ pub fn run_run(a: RunArgs) -> anyhow::Result<Outcome> {
     let net = load_model(&a.model)?;
     let gt = default_gt(&a.input, &a.gt);
     let inputs = load_inputs(&a.input, gt.as_deref(), a.frames.max(1), net.input)?;
-    let truth = gt.as_deref().map(Truth::load).transpose()?;
+    let truth = gt.as_deref().map(load_truth).transpose()?;
     let rule = if a.dynapcnn_rule == "sinabs" {
         DynapRule::Sinabs
     } else {
@@ -666,7 +626,7 @@ pub struct CompareRow {
 
 pub fn run_compare(a: CompareArgs) -> anyhow::Result<Outcome> {
     let gt = default_gt(&a.input, &a.gt);
-    let truth = gt.as_deref().map(Truth::load).transpose()?;
+    let truth = gt.as_deref().map(load_truth).transpose()?;
     let mut rows = Vec::new();
     for (chip_name, model_file) in DEFAULT_PAIRS {
         let chip = load_chip(chip_name)?;

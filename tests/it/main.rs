@@ -10,4 +10,5 @@ mod nets;
 mod nir;
 mod run_cli;
 mod trace;
+mod track;
 mod train;

@@ -150,6 +150,11 @@ fn weights_file_round_trips_through_a_model() {
     let mut trained = net.clone();
     t.store(&mut trained);
     save_npz(&trained, &d.join("w.npz")).unwrap();
+    // Entries carry the zip epoch (DOS date 1980-01-01, time 0), not the clock: retraining
+    // reproduces a weights file byte for byte.
+    let bytes = std::fs::read(d.join("w.npz")).unwrap();
+    assert_eq!(&bytes[..4], b"PK\x03\x04");
+    assert_eq!(&bytes[10..14], &[0, 0, 0x21, 0]);
     let toml = src.replace("[weights]\nseed = 1", "[weights]\nfile = \"w.npz\"");
     assert_ne!(toml, src);
     std::fs::write(d.join("m.toml"), toml).unwrap();

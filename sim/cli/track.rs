@@ -1,0 +1,190 @@
+//! `neurochip track`: the seed paper's whole experiment, closed loop: the ROI follows each
+//! simulated chip's own answers through a recording, and the pixel error is measured.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use serde::Serialize;
+
+use super::map::{load_chip, load_model, resolve_model, DEFAULT_PAIRS};
+use super::run::{layout_of, DEFAULT_GT, DEFAULT_TRACE};
+use super::Outcome;
+use neurochip::engine::{DynapRule, Engine, RunOptions};
+use neurochip::map::{self, AkidaMode, MapOptions};
+use neurochip::trace::truth::GroundTruth;
+use neurochip::trace::{OpenOptions, Reader};
+use neurochip::track::{self, Track};
+
+/// Arguments of `neurochip track`.
+#[derive(Debug, clap::Args)]
+pub struct TrackArgs {
+    /// Chip name or file; with `--model`. Default: the three shipped ball models on their
+    /// chips (the trained DynapCNN detector, the Akida and Loihi 2 models' random weights).
+    #[arg(long, requires = "model")]
+    pub chip: Option<String>,
+    /// Model file; with `--chip`.
+    #[arg(long, requires = "chip")]
+    pub model: Option<PathBuf>,
+    /// Recording.
+    #[arg(long, default_value = DEFAULT_TRACE)]
+    pub input: PathBuf,
+    /// Its ground truth (`t_us,x_px,y_px,radius_px,visible[,flight]`). Default: INPUT with
+    /// `_gt.csv` (the shipped rally's truth for the shipped rally).
+    #[arg(long)]
+    pub gt: Option<PathBuf>,
+    /// Most frames in view to track.
+    #[arg(long, default_value_t = 100_000)]
+    pub frames: usize,
+    /// Time steps per inference (default: 20 on Loihi, 1 elsewhere).
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// DynapCNN neuron rule.
+    #[arg(long, default_value = "chip", value_parser = ["chip", "sinabs"])]
+    pub dynapcnn_rule: String,
+    /// Print JSON (with every frame) instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Serialize)]
+struct TrackRow {
+    chip: String,
+    model: String,
+    /// Whether the chip takes the network; when not, `violations` says why.
+    ok: bool,
+    violations: Vec<String>,
+    #[serde(flatten)]
+    track: Option<Track>,
+}
+
+#[derive(Debug, Serialize)]
+struct TrackReport {
+    input: String,
+    gt: String,
+    dynapcnn_rule: String,
+    tracks: Vec<TrackRow>,
+}
+
+pub fn run_track(a: TrackArgs) -> anyhow::Result<Outcome> {
+    let input = resolve_model(&a.input);
+    let gt = match &a.gt {
+        Some(g) => resolve_model(g),
+        None if a.input == std::path::Path::new(DEFAULT_TRACE) => {
+            resolve_model(std::path::Path::new(DEFAULT_GT))
+        }
+        None => {
+            let stem = input
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            input.with_file_name(format!("{stem}_gt.csv"))
+        }
+    };
+    let truth = GroundTruth::load(&gt)?;
+    let pairs: Vec<(String, PathBuf)> = match (&a.chip, &a.model) {
+        (Some(c), Some(m)) => vec![(c.clone(), m.clone())],
+        _ => DEFAULT_PAIRS
+            .iter()
+            .map(|&(c, m)| (c.to_string(), PathBuf::from(m)))
+            .collect(),
+    };
+    let rule = if a.dynapcnn_rule == "sinabs" {
+        DynapRule::Sinabs
+    } else {
+        DynapRule::Chip
+    };
+    let mut rows = Vec::new();
+    for (c, m) in &pairs {
+        let chip = load_chip(c)?;
+        let net = load_model(m)?;
+        let placement = map::map(
+            &chip,
+            &net,
+            &MapOptions {
+                akida_mode: AkidaMode::AllNps,
+            },
+        );
+        if !placement.ok {
+            rows.push(TrackRow {
+                chip: chip.name.clone(),
+                model: net.name.clone(),
+                ok: false,
+                violations: placement
+                    .violations
+                    .iter()
+                    .map(|v| v.message.clone())
+                    .collect(),
+                track: None,
+            });
+            continue;
+        }
+        let layout = layout_of(&chip, &net, &placement)?;
+        let opts = RunOptions {
+            steps: a.steps.unwrap_or(match chip.family {
+                neurochip::chip::Family::Loihi(_) => 20,
+                _ => 1,
+            }),
+            dynapcnn_rule: rule,
+            ..RunOptions::default()
+        };
+        let eng = Engine::new(&chip, &net, &layout, &opts)?;
+        let mut reader = Reader::open(&input, &OpenOptions::default())
+            .with_context(|| format!("cannot read {}", input.display()))?;
+        let t = track::track(&mut reader, &eng, &truth, a.frames.max(1))
+            .with_context(|| format!("tracking with {} on {}", net.name, chip.name))?;
+        rows.push(TrackRow {
+            chip: chip.name.clone(),
+            model: net.name.clone(),
+            ok: true,
+            violations: Vec::new(),
+            track: Some(t),
+        });
+    }
+    let ok = rows.iter().all(|r| r.ok);
+    if a.json {
+        let report = TrackReport {
+            input: input.display().to_string(),
+            gt: gt.display().to_string(),
+            dynapcnn_rule: a.dynapcnn_rule.clone(),
+            tracks: rows,
+        };
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "closed-loop tracking on {} ({} rule on DynapCNN): the ROI follows each chip's own answers",
+            input.display(),
+            a.dynapcnn_rule
+        );
+        println!(
+            "{:<10} {:<24} {:>7} {:>7} {:>7} {:>11} {:>7} {:>13}",
+            "chip", "model", "frames", "starts", "silent", "error [px]", "lost", "latency [us]"
+        );
+        for r in &rows {
+            match &r.track {
+                Some(t) => println!(
+                    "{:<10} {:<24} {:>7} {:>7} {:>7} {:>11} {:>7} {:>13}",
+                    r.chip,
+                    r.model,
+                    t.frames,
+                    t.starts,
+                    t.silent_frames,
+                    t.mean_error_px
+                        .map(|e| format!("{e:.2}"))
+                        .unwrap_or_else(|| "-".into()),
+                    t.lost_frames,
+                    t.mean_latency_us
+                        .map(|e| format!("{e:.1}"))
+                        .unwrap_or_else(|| "-".into()),
+                ),
+                None => println!(
+                    "{:<10} {:<24} rejected: {}",
+                    r.chip,
+                    r.model,
+                    r.violations.join("; ")
+                ),
+            }
+        }
+        println!("lost: frames more than half the ROI (32 px for 64 x 64) from the ball; starts: trajectories begun on their ground-truth start region.");
+    }
+    Ok(if ok { Outcome::Ok } else { Outcome::Rejected })
+}

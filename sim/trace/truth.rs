@@ -1,0 +1,157 @@
+//! Ground-truth ball positions: the CSV that `neurochip synth` writes
+//! (`t_us,x_px,y_px,radius_px,visible[,flight]`, one row per millisecond), or any file of
+//! that shape for a labelled recording.
+
+use std::path::{Path, PathBuf};
+
+/// One labelled instant.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TruthRow {
+    /// Time, us, in the recording's time base.
+    pub t_us: u64,
+    /// Ball centre, sensor pixels.
+    pub x: f64,
+    /// See [`Self::x`].
+    pub y: f64,
+    /// Whether the centre is on the sensor.
+    pub visible: bool,
+    /// Trajectory number (`-1` between flights); `None` when the file has no such column.
+    pub flight: Option<i64>,
+}
+
+/// Why a ground-truth file could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum TruthError {
+    /// The file could not be read.
+    #[error("cannot read {}: {reason}", file.display())]
+    Io {
+        /// The file.
+        file: PathBuf,
+        /// The error.
+        reason: String,
+    },
+    /// A row is malformed.
+    #[error("{}:{line}: expected t_us,x_px,y_px,radius_px,visible[,flight]: {reason}", file.display())]
+    Row {
+        /// The file.
+        file: PathBuf,
+        /// Line number, from 1.
+        line: usize,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+/// Ball positions over a recording, in time order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GroundTruth {
+    /// The rows, sorted by time.
+    pub rows: Vec<TruthRow>,
+}
+
+impl GroundTruth {
+    /// Reads a ground-truth CSV (header line first).
+    pub fn load(path: &Path) -> Result<GroundTruth, TruthError> {
+        let text = std::fs::read_to_string(path).map_err(|e| TruthError::Io {
+            file: path.to_path_buf(),
+            reason: e.to_string(),
+        })?;
+        let mut rows: Vec<TruthRow> = Vec::new();
+        for (n, line) in text.lines().enumerate().skip(1) {
+            if line.trim().is_empty() {
+                continue;
+            }
+            let bad = |reason: String| TruthError::Row {
+                file: path.to_path_buf(),
+                line: n + 1,
+                reason,
+            };
+            let f: Vec<&str> = line.split(',').map(str::trim).collect();
+            if f.len() < 5 {
+                return Err(bad(format!("{} fields", f.len())));
+            }
+            let num = |i: usize, what: &str| -> Result<f64, TruthError> {
+                f[i].parse::<f64>()
+                    .ok()
+                    .filter(|v| v.is_finite())
+                    .ok_or_else(|| bad(format!("{what} `{}` is not a finite number", f[i])))
+            };
+            let t_us: u64 = f[0]
+                .parse()
+                .map_err(|_| bad(format!("t_us `{}` is not a whole number", f[0])))?;
+            if rows.last().is_some_and(|r| r.t_us > t_us) {
+                return Err(bad(format!("time {t_us} goes back")));
+            }
+            let flight = match f.get(5) {
+                Some(s) => Some(
+                    s.parse::<i64>()
+                        .map_err(|_| bad(format!("flight `{s}` is not a whole number")))?,
+                ),
+                None => None,
+            };
+            rows.push(TruthRow {
+                t_us,
+                x: num(1, "x_px")?,
+                y: num(2, "y_px")?,
+                visible: f[4] == "1",
+                flight,
+            });
+        }
+        Ok(GroundTruth { rows })
+    }
+
+    /// The row nearest to time `t` if it shows the ball and lies within 1 ms of `t`.
+    pub fn row_at(&self, t: u64) -> Option<&TruthRow> {
+        let i = self.rows.partition_point(|r| r.t_us < t);
+        let near = [i.checked_sub(1), Some(i)]
+            .into_iter()
+            .flatten()
+            .filter_map(|j| self.rows.get(j))
+            .min_by_key(|r| r.t_us.abs_diff(t))?;
+        (near.visible && near.t_us.abs_diff(t) <= 1000).then_some(near)
+    }
+
+    /// The visible ball centre nearest to time `t` (within 1 ms).
+    pub fn at(&self, t: u64) -> Option<(f64, f64)> {
+        self.row_at(t).map(|r| (r.x, r.y))
+    }
+
+    /// The first visible position.
+    pub fn first_visible(&self) -> Option<(f64, f64)> {
+        self.rows.iter().find(|r| r.visible).map(|r| (r.x, r.y))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn load(text: &str) -> Result<GroundTruth, TruthError> {
+        let p = std::env::temp_dir().join(format!("neurochip-truth-{}.csv", std::process::id()));
+        std::fs::write(&p, text).unwrap();
+        let r = GroundTruth::load(&p);
+        let _ = std::fs::remove_file(&p);
+        r
+    }
+
+    #[test]
+    fn nearest_visible_row_within_a_millisecond() {
+        let g = load("t_us,x_px,y_px,radius_px,visible,flight\n0,1,2,3,0,-1\n1000,10,20,3,1,0\n2000,11,21,3,1,0\n").unwrap();
+        assert_eq!(g.at(0), None);
+        assert_eq!(g.at(1400), Some((10.0, 20.0)));
+        assert_eq!(g.at(1600), Some((11.0, 21.0)));
+        assert_eq!(g.at(3001), None);
+        assert_eq!(g.row_at(2000).unwrap().flight, Some(0));
+        assert_eq!(g.first_visible(), Some((10.0, 20.0)));
+    }
+
+    #[test]
+    fn bad_rows_name_the_line() {
+        let e = load("h\n0,1,2,3,1\n5,nan,2,3,1\n").unwrap_err().to_string();
+        assert!(e.contains(":3:") && e.contains("x_px"), "{e}");
+        let e = load("h\n10,1,2,3,1\n5,1,2,3,1\n").unwrap_err().to_string();
+        assert!(e.contains(":3:") && e.contains("goes back"), "{e}");
+        let e = load("h\n10,1,2\n").unwrap_err().to_string();
+        assert!(e.contains(":2:"), "{e}");
+    }
+}

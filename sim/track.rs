@@ -1,0 +1,226 @@
+//! Closed-loop tracking, the seed paper's experiment: 1 ms frames cut by a region of
+//! interest centred on the ball's last known position, where that position is the simulated
+//! chip's own previous answer, not the ground truth.
+//!
+//! Each trajectory starts from its ground-truth position (the paper's manually defined start
+//! regions); from then on the ROI follows the detector. A frame whose output is silent keeps
+//! the ROI where it was. Between trajectories (no visible ball) nothing runs. The error is
+//! measured against the ground truth on every frame the detector ran.
+
+use serde::Serialize;
+
+use crate::engine::{Engine, EngineError, Frame as EngineFrame};
+use crate::model::Shape;
+use crate::report::Output;
+use crate::trace::framing::{Framer, FramerConfig};
+use crate::trace::truth::GroundTruth;
+use crate::trace::{Reader, TraceError};
+
+/// Why tracking stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum TrackError {
+    /// Reading the recording failed.
+    #[error(transparent)]
+    Trace(#[from] TraceError),
+    /// The engine refused a frame.
+    #[error(transparent)]
+    Engine(#[from] EngineError),
+    /// The recording or network does not suit tracking.
+    #[error("{0}")]
+    Setup(String),
+}
+
+/// One frame of a track.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TrackFrame {
+    /// Window start, us.
+    pub t_us: u64,
+    /// Trajectory number from the ground truth (`-1` when the file has none).
+    pub flight: i64,
+    /// Ground-truth ball centre, sensor pixels.
+    pub truth: [f64; 2],
+    /// The detector's answer, sensor pixels (`None`: silent output, or the start frame of a
+    /// trajectory, where the ROI is put on the start region instead).
+    pub estimate: Option<[f64; 2]>,
+    /// Distance between the two, px.
+    pub error_px: Option<f64>,
+    /// Simulated latency of the inference, us.
+    pub latency_us: Option<f64>,
+}
+
+/// One trajectory's summary.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FlightSummary {
+    /// Trajectory number.
+    pub flight: i64,
+    /// Frames the detector answered.
+    pub frames: usize,
+    /// Mean error over them, px.
+    pub mean_error_px: Option<f64>,
+    /// Largest error, px.
+    pub max_error_px: Option<f64>,
+    /// Frames whose error exceeded half the ROI (the ball had left the ROI's centre half).
+    pub lost_frames: usize,
+}
+
+/// A whole track.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Track {
+    /// Frames the detector answered.
+    pub frames: usize,
+    /// Frames with a silent output (ROI held).
+    pub silent_frames: usize,
+    /// Trajectory starts (ROI put on the ground truth).
+    pub starts: usize,
+    /// Mean error over answered frames, px.
+    pub mean_error_px: Option<f64>,
+    /// Frames whose error exceeded half the ROI.
+    pub lost_frames: usize,
+    /// Mean simulated latency per inference, us.
+    pub mean_latency_us: Option<f64>,
+    /// Per trajectory.
+    pub flights: Vec<FlightSummary>,
+    /// Every frame in view.
+    pub track: Vec<TrackFrame>,
+}
+
+/// Runs `eng` closed-loop over the recording `reader` with ground truth `truth`, for at most
+/// `max_frames` frames in view.
+pub fn track(
+    reader: &mut Reader,
+    eng: &Engine,
+    truth: &GroundTruth,
+    max_frames: usize,
+) -> Result<Track, TrackError> {
+    let shape: Shape = eng.hw().input;
+    if shape.c != 1 || shape.h != shape.w {
+        return Err(TrackError::Setup(format!(
+            "the network reads {shape}, not a square single-channel frame"
+        )));
+    }
+    let g = reader
+        .geometry()
+        .ok_or_else(|| TrackError::Setup("the recording does not state its geometry".into()))?;
+    let start = truth
+        .first_visible()
+        .ok_or_else(|| TrackError::Setup("the ground truth never shows the ball".into()))?;
+    let size = shape.h as u16;
+    let mut framer = Framer::new(FramerConfig {
+        window_us: 1000,
+        size,
+        geometry: g,
+        start_center: (start.0 as f32, start.1 as f32),
+        t_start_us: None,
+    });
+    let mut frames: Vec<TrackFrame> = Vec::new();
+    let mut starts = 0;
+    // The trajectory being followed, if any.
+    let mut following: Option<i64> = None;
+    let mut failed: Option<TrackError> = None;
+    let mut on_frame = |f: &crate::trace::framing::Frame| -> Option<(f32, f32)> {
+        if failed.is_some() || frames.len() >= max_frames {
+            return None;
+        }
+        let Some(row) = truth.row_at(f.t_start_us + f.window_us / 2) else {
+            following = None;
+            return None;
+        };
+        let flight = row.flight.unwrap_or(-1);
+        let mut tf = TrackFrame {
+            t_us: f.t_start_us,
+            flight,
+            truth: [row.x, row.y],
+            estimate: None,
+            error_px: None,
+            latency_us: None,
+        };
+        if following != Some(flight) {
+            // A new trajectory: the next window goes on its start region.
+            following = Some(flight);
+            starts += 1;
+            frames.push(tf);
+            return Some((row.x as f32, row.y as f32));
+        }
+        let data = f.pixels.iter().map(|&p| p as u32).collect();
+        let result = EngineFrame::new(shape, data)
+            .map_err(TrackError::from)
+            .and_then(|fr| eng.simulate(&fr, false).map_err(TrackError::from));
+        let r = match result {
+            Ok(r) => r,
+            Err(e) => {
+                failed = Some(e);
+                return None;
+            }
+        };
+        tf.latency_us = Some(r.stats.latency_ps as f64 * 1e-6);
+        let out = Output::decode(&r.stats.output);
+        let next = match (out.x, out.y, r.stats.output.iter().any(|&v| v > 0)) {
+            (Some(x), Some(y), true) => {
+                let est = [
+                    f.roi.x0 as f64 + x as f64 + 0.5,
+                    f.roi.y0 as f64 + y as f64 + 0.5,
+                ];
+                tf.estimate = Some(est);
+                tf.error_px = Some((est[0] - row.x).hypot(est[1] - row.y));
+                Some((est[0] as f32, est[1] as f32))
+            }
+            _ => None,
+        };
+        frames.push(tf);
+        next
+    };
+    let mut batch = Vec::with_capacity(1 << 16);
+    while reader.read_batch(&mut batch)? > 0 {
+        framer.push_events(&batch, &mut on_frame);
+        batch.clear();
+    }
+    framer.finish(&mut on_frame);
+    if let Some(e) = failed {
+        return Err(e);
+    }
+    Ok(summarise(frames, starts, size))
+}
+
+fn mean(v: &[f64]) -> Option<f64> {
+    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+}
+
+fn summarise(track: Vec<TrackFrame>, starts: usize, size: u16) -> Track {
+    let lost = |e: f64| e > size as f64 / 2.0;
+    let answered: Vec<f64> = track.iter().filter_map(|f| f.error_px).collect();
+    let latencies: Vec<f64> = track.iter().filter_map(|f| f.latency_us).collect();
+    let mut ids: Vec<i64> = track.iter().map(|f| f.flight).collect();
+    ids.dedup();
+    ids.sort_unstable();
+    ids.dedup();
+    let flights = ids
+        .iter()
+        .map(|&id| {
+            let errs: Vec<f64> = track
+                .iter()
+                .filter(|f| f.flight == id)
+                .filter_map(|f| f.error_px)
+                .collect();
+            FlightSummary {
+                flight: id,
+                frames: errs.len(),
+                mean_error_px: mean(&errs),
+                max_error_px: errs.iter().copied().reduce(f64::max),
+                lost_frames: errs.iter().filter(|&&e| lost(e)).count(),
+            }
+        })
+        .collect();
+    Track {
+        frames: answered.len(),
+        silent_frames: track
+            .iter()
+            .filter(|f| f.latency_us.is_some() && f.estimate.is_none())
+            .count(),
+        starts,
+        mean_error_px: mean(&answered),
+        lost_frames: answered.iter().filter(|&&e| lost(e)).count(),
+        mean_latency_us: mean(&latencies),
+        flights,
+        track,
+    }
+}

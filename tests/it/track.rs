@@ -1,0 +1,135 @@
+//! Closed-loop tracking: the ROI follows the detector's own answers.
+
+use neurochip::engine::{DynapRule, Engine, Layout, RunOptions};
+use neurochip::model::Shape;
+use neurochip::trace::truth::GroundTruth;
+use neurochip::trace::writer::Evt3Writer;
+use neurochip::trace::{Event, Geometry, OpenOptions, Reader};
+
+use super::common::{neurochip, tempdir};
+use super::nets::{layer, linear, msif, network};
+
+/// A detector that is exact up to a known offset: x neuron `i` sums column `i` of the frame
+/// and y neuron `j` row `j`, so for a 3 x 3 blob the first maximum is the blob's left column
+/// and top row, one pixel left of and above its centre pixel.
+fn column_row_detector() -> neurochip::model::Network {
+    let layers = vec![layer("xy", linear(128), msif(1.0))];
+    let mut net = network("xy", Shape::new(1, 64, 64), layers, 0, |_, _| 0.0);
+    let w = &mut net.layers[0].weight.as_mut().unwrap().data;
+    for p in 0..64 * 64 {
+        let (y, x) = (p / 64, p % 64);
+        w[x * 4096 + p] = 1.0;
+        w[(64 + y) * 4096 + p] = 1.0;
+    }
+    net
+}
+
+/// A 3 x 3 blob centred on pixel `(cx(t), cy)` for every 100 us of each millisecond in
+/// `flights` (`(first ms, last ms, x at the first ms, px per ms, row)`), with its ground
+/// truth at the centre pixel's centre.
+fn blob_recording(
+    dir: &std::path::Path,
+    flights: &[(u64, u64, u64, u64, u16)],
+) -> (std::path::PathBuf, GroundTruth) {
+    let g = Geometry {
+        width: 320,
+        height: 240,
+    };
+    let path = dir.join("blob.raw");
+    let mut w = Evt3Writer::new(std::fs::File::create(&path).unwrap(), g).unwrap();
+    let mut csv = String::from("t_us,x_px,y_px,radius_px,visible,flight\n");
+    let last = flights.iter().map(|f| f.1).max().unwrap();
+    for ms in 0..=last + 1 {
+        let on = flights
+            .iter()
+            .enumerate()
+            .find(|(_, f)| (f.0..=f.1).contains(&ms));
+        match on {
+            Some((id, &(first, _, x0, v, y))) => {
+                let cx = (x0 + v * (ms - first)) as u16;
+                for k in 0..10 {
+                    for dy in 0..3 {
+                        for dx in 0..3 {
+                            w.push(&Event {
+                                t_us: ms * 1000 + k * 100,
+                                x: cx - 1 + dx,
+                                y: y - 1 + dy,
+                                p: 1,
+                            })
+                            .unwrap();
+                        }
+                    }
+                }
+                csv += &format!("{},{}.5,{}.5,1.5,1,{id}\n", ms * 1000 + 500, cx, y);
+            }
+            None => {
+                // A noise event keeps time moving between flights.
+                w.push(&Event {
+                    t_us: ms * 1000,
+                    x: 5,
+                    y: 5,
+                    p: 0,
+                })
+                .unwrap();
+                csv += &format!("{},0,0,0,0,-1\n", ms * 1000 + 500);
+            }
+        }
+    }
+    w.finish().unwrap();
+    let gt = dir.join("blob_gt.csv");
+    std::fs::write(&gt, csv).unwrap();
+    (path, GroundTruth::load(&gt).unwrap())
+}
+
+#[test]
+fn the_roi_follows_the_detector_through_each_flight() {
+    let d = tempdir("track");
+    // Flight 0: 30 ms rightwards at 2 px/ms; a gap; flight 1 elsewhere, 20 ms standing still.
+    let (rec, truth) = blob_recording(&d, &[(2, 31, 60, 2, 100), (40, 59, 250, 0, 60)]);
+    let chip = neurochip::chip::load("speck2f").unwrap();
+    let net = column_row_detector();
+    let layout = Layout::sequential(&chip, &net).unwrap();
+    for rule in [DynapRule::Chip, DynapRule::Sinabs] {
+        let opts = RunOptions {
+            dynapcnn_rule: rule,
+            ..RunOptions::default()
+        };
+        let eng = Engine::new(&chip, &net, &layout, &opts).unwrap();
+        let mut r = Reader::open(&rec, &OpenOptions::default()).unwrap();
+        let t = neurochip::track::track(&mut r, &eng, &truth, 10_000).unwrap();
+        // Each flight's first frame only places the ROI; every later frame is answered.
+        assert_eq!(t.starts, 2, "{rule:?}");
+        assert_eq!(t.frames, 29 + 19, "{rule:?}");
+        assert_eq!((t.silent_frames, t.lost_frames), (0, 0));
+        // The answer is one pixel left and up of the centre, on every frame: the ROI kept
+        // the blob in view all the way (it moved 58 px in flight 0, far beyond one ROI).
+        for f in t.track.iter().filter(|f| f.estimate.is_some()) {
+            let e = f.error_px.unwrap();
+            assert!(
+                (e - 2f64.sqrt()).abs() < 1e-9,
+                "{rule:?} at {} us: {e}",
+                f.t_us
+            );
+        }
+        assert_eq!(t.flights.len(), 2);
+        assert_eq!(t.flights[0].frames, 29);
+        assert!(t.mean_latency_us.unwrap() > 0.0);
+    }
+}
+
+#[test]
+fn track_cli_runs_the_shipped_detectors() {
+    let r = neurochip(&["track", "--frames", "300", "--json"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let j: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
+    let tracks = j["tracks"].as_array().unwrap();
+    assert_eq!(tracks.len(), 3);
+    let speck = &tracks[0];
+    assert_eq!(speck["chip"], "speck2f");
+    assert!(speck["frames"].as_u64().unwrap() > 100, "{speck}");
+    assert!(speck["mean_error_px"].as_f64().is_some());
+    assert_eq!(speck["track"].as_array().unwrap().len(), 300);
+    let r = neurochip(&["track", "--gt", "no/such.csv"]);
+    assert_eq!(r.code, 2);
+    assert!(r.stderr.contains("no/such.csv"), "{}", r.stderr);
+}
