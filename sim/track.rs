@@ -3,9 +3,11 @@
 //! chip's own previous answer, not the ground truth.
 //!
 //! Each trajectory starts from its ground-truth position (the paper's manually defined start
-//! regions); from then on the ROI follows the detector. A frame whose output is silent keeps
-//! the ROI where it was. Between trajectories (no visible ball) nothing runs. The error is
-//! measured against the ground truth on every frame the detector ran.
+//! regions); from then on the ROI follows the detector. A frame whose output is silent (no
+//! spike in the x or the y population) keeps the tracker's position, and so the ROI, where
+//! it was. Between trajectories (no visible ball) nothing runs. The tracking error is the
+//! distance from the tracker's position to the ground truth on every frame the detector
+//! ran, silent ones included.
 
 use serde::Serialize;
 
@@ -39,10 +41,13 @@ pub struct TrackFrame {
     pub flight: i64,
     /// Ground-truth ball centre, sensor pixels.
     pub truth: [f64; 2],
-    /// The detector's answer, sensor pixels (`None`: silent output, or the start frame of a
-    /// trajectory, where the ROI is put on the start region instead).
+    /// Where the tracker puts the ball after this frame, sensor pixels: the detector's
+    /// answer, or after a silent output the position it held (`None` on the start frame of
+    /// a trajectory, where the ROI is put on the start region instead).
     pub estimate: Option<[f64; 2]>,
-    /// Distance between the two, px.
+    /// Whether the output was silent (no spike in a population), the position held.
+    pub silent: bool,
+    /// Distance between the estimate and the truth, px.
     pub error_px: Option<f64>,
     /// Simulated latency of the inference, us.
     pub latency_us: Option<f64>,
@@ -53,9 +58,9 @@ pub struct TrackFrame {
 pub struct FlightSummary {
     /// Trajectory number.
     pub flight: i64,
-    /// Frames the detector answered.
+    /// Frames tracked (all but the start frame).
     pub frames: usize,
-    /// Mean error over them, px.
+    /// Mean tracking error over them, px.
     pub mean_error_px: Option<f64>,
     /// Largest error, px.
     pub max_error_px: Option<f64>,
@@ -66,14 +71,17 @@ pub struct FlightSummary {
 /// A whole track.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Track {
-    /// Frames the detector answered.
+    /// Frames tracked (in view, not a trajectory's start frame).
     pub frames: usize,
-    /// Frames with a silent output (ROI held).
+    /// Of these, frames with a silent output (position and ROI held).
     pub silent_frames: usize,
     /// Trajectory starts (ROI put on the ground truth).
     pub starts: usize,
-    /// Mean error over answered frames, px.
+    /// Mean tracking error over tracked frames (a silent frame counts with the position
+    /// held), px.
     pub mean_error_px: Option<f64>,
+    /// Mean error over the frames the detector answered, px.
+    pub answered_error_px: Option<f64>,
     /// Frames whose error exceeded half the ROI.
     pub lost_frames: usize,
     /// Mean simulated latency per inference, us.
@@ -114,8 +122,9 @@ pub fn track(
     });
     let mut frames: Vec<TrackFrame> = Vec::new();
     let mut starts = 0;
-    // The trajectory being followed, if any.
+    // The trajectory being followed, if any, and where the tracker has the ball.
     let mut following: Option<i64> = None;
+    let mut pos = [0f64; 2];
     let mut failed: Option<TrackError> = None;
     let mut on_frame = |f: &crate::trace::framing::Frame| -> Option<(f32, f32)> {
         if failed.is_some() || frames.len() >= max_frames {
@@ -131,12 +140,14 @@ pub fn track(
             flight,
             truth: [row.x, row.y],
             estimate: None,
+            silent: false,
             error_px: None,
             latency_us: None,
         };
         if following != Some(flight) {
             // A new trajectory: the next window goes on its start region.
             following = Some(flight);
+            pos = [row.x, row.y];
             starts += 1;
             frames.push(tf);
             return Some((row.x as f32, row.y as f32));
@@ -154,18 +165,24 @@ pub fn track(
         };
         tf.latency_us = Some(r.stats.latency_ps as f64 * 1e-6);
         let out = Output::decode(&r.stats.output);
-        let next = match (out.x, out.y, r.stats.output.iter().any(|&v| v > 0)) {
+        let half = r.stats.output.len() / 2;
+        let spiked = |v: &[i64]| v.iter().any(|&c| c > 0);
+        let (xs, ys) = r.stats.output.split_at(half);
+        let next = match (out.x, out.y, spiked(xs) && spiked(ys)) {
             (Some(x), Some(y), true) => {
-                let est = [
+                pos = [
                     f.roi.x0 as f64 + x as f64 + 0.5,
                     f.roi.y0 as f64 + y as f64 + 0.5,
                 ];
-                tf.estimate = Some(est);
-                tf.error_px = Some((est[0] - row.x).hypot(est[1] - row.y));
-                Some((est[0] as f32, est[1] as f32))
+                Some((pos[0] as f32, pos[1] as f32))
             }
-            _ => None,
+            _ => {
+                tf.silent = true;
+                None
+            }
         };
+        tf.estimate = Some(pos);
+        tf.error_px = Some((pos[0] - row.x).hypot(pos[1] - row.y));
         frames.push(tf);
         next
     };
@@ -187,7 +204,12 @@ fn mean(v: &[f64]) -> Option<f64> {
 
 fn summarise(track: Vec<TrackFrame>, starts: usize, size: u16) -> Track {
     let lost = |e: f64| e > size as f64 / 2.0;
-    let answered: Vec<f64> = track.iter().filter_map(|f| f.error_px).collect();
+    let tracked: Vec<f64> = track.iter().filter_map(|f| f.error_px).collect();
+    let answered: Vec<f64> = track
+        .iter()
+        .filter(|f| !f.silent)
+        .filter_map(|f| f.error_px)
+        .collect();
     let latencies: Vec<f64> = track.iter().filter_map(|f| f.latency_us).collect();
     let mut ids: Vec<i64> = track.iter().map(|f| f.flight).collect();
     ids.dedup();
@@ -211,14 +233,12 @@ fn summarise(track: Vec<TrackFrame>, starts: usize, size: u16) -> Track {
         })
         .collect();
     Track {
-        frames: answered.len(),
-        silent_frames: track
-            .iter()
-            .filter(|f| f.latency_us.is_some() && f.estimate.is_none())
-            .count(),
+        frames: tracked.len(),
+        silent_frames: track.iter().filter(|f| f.silent).count(),
         starts,
-        mean_error_px: mean(&answered),
-        lost_frames: answered.iter().filter(|&&e| lost(e)).count(),
+        mean_error_px: mean(&tracked),
+        answered_error_px: mean(&answered),
+        lost_frames: tracked.iter().filter(|&&e| lost(e)).count(),
         mean_latency_us: mean(&latencies),
         flights,
         track,

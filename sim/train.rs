@@ -15,7 +15,7 @@
 
 use std::path::Path;
 
-use rand::SeedableRng;
+use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::Serialize;
@@ -47,17 +47,23 @@ pub struct TrainConfig {
     pub sigma_px: f32,
     /// Height of the target bumps, spikes.
     pub peak: f32,
+    /// Largest random translation of a training frame (and its target), px per axis, drawn
+    /// afresh for every sample in every epoch; 0 trains on the frames as cut. A tracker whose
+    /// ROI follows its own answers sees the ball further from the centre than frames
+    /// centred by the ground truth show.
+    pub shift_px: usize,
 }
 
 impl Default for TrainConfig {
     fn default() -> Self {
         TrainConfig {
-            epochs: 10,
+            epochs: 20,
             batch: 32,
             lr: 2e-3,
             seed: 0,
             sigma_px: 1.5,
             peak: 4.0,
+            shift_px: 8,
         }
     }
 }
@@ -484,9 +490,27 @@ impl Trainer {
             let mut loss_sum = 0f64;
             let mut batches = 0usize;
             for chunk in order.chunks(cfg.batch) {
+                // Shifts are drawn in sample order, before the parallel part.
+                let shifts: Vec<(isize, isize)> = chunk
+                    .iter()
+                    .map(|_| {
+                        let s = cfg.shift_px.min(1 << 16) as i64;
+                        if s == 0 {
+                            (0, 0)
+                        } else {
+                            let mut d = || rng.random_range(-s..=s) as isize;
+                            (d(), d())
+                        }
+                    })
+                    .collect();
+                let input = self.stages[0].input;
                 let per: Vec<(f64, Vec<f32>)> = chunk
                     .par_iter()
-                    .map(|&i| self.gradient(&train[i], cfg))
+                    .zip(&shifts)
+                    .map(|(&i, &d)| match shifted(&train[i], input, d) {
+                        Some(s) => self.gradient(&s, cfg),
+                        None => self.gradient(&train[i], cfg),
+                    })
                     .collect();
                 // Summed in sample order: the same bits for any thread count.
                 let mut grad = vec![0f32; self.params.len()];
@@ -568,9 +592,38 @@ fn bumps(n: usize, target: [f32; 2], cfg: &TrainConfig) -> Vec<f32> {
         .collect()
 }
 
+/// `s` translated by `(dx, dy)` pixels (zero fill), its target moved with it; `None` for no
+/// shift, or one that would move the target out of the frame.
+fn shifted(s: &Sample, shape: Shape, (dx, dy): (isize, isize)) -> Option<Sample> {
+    if (dx, dy) == (0, 0) {
+        return None;
+    }
+    let (h, w) = (shape.h as isize, shape.w as isize);
+    let target = [s.target[0] + dx as f32, s.target[1] + dy as f32];
+    if !(0.0..w as f32).contains(&target[0]) || !(0.0..h as f32).contains(&target[1]) {
+        return None;
+    }
+    let mut input = vec![0f32; s.input.len()];
+    for c in 0..shape.c as isize {
+        for y in 0..h {
+            let sy = y - dy;
+            if !(0..h).contains(&sy) {
+                continue;
+            }
+            for x in 0..w {
+                let sx = x - dx;
+                if (0..w).contains(&sx) {
+                    input[((c * h + y) * w + x) as usize] =
+                        s.input[((c * h + sy) * w + sx) as usize];
+                }
+            }
+        }
+    }
+    Some(Sample { input, target })
+}
+
 /// Fisher-Yates with a seeded stream.
 fn shuffle(v: &mut [usize], rng: &mut ChaCha8Rng) {
-    use rand::RngExt;
     for i in (1..v.len()).rev() {
         let j = rng.random_range(0..=i);
         v.swap(i, j);
@@ -815,6 +868,23 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn shifting_moves_pixels_and_target_together() {
+        let shape = Shape::new(1, 4, 4);
+        let mut input = vec![0f32; 16];
+        input[4 + 1] = 1.0; // (x 1, y 1)
+        let s = Sample {
+            input,
+            target: [1.5, 1.5],
+        };
+        let t = shifted(&s, shape, (2, -1)).unwrap();
+        assert_eq!(t.target, [3.5, 0.5]);
+        assert_eq!(t.input.iter().position(|&v| v == 1.0), Some(3));
+        assert_eq!(t.input.iter().sum::<f32>(), 1.0);
+        assert!(shifted(&s, shape, (-2, 0)).is_none());
+        assert!(shifted(&s, shape, (0, 0)).is_none());
     }
 
     #[test]

@@ -156,19 +156,30 @@ pub fn run_track(a: TrackArgs) -> anyhow::Result<Outcome> {
             a.dynapcnn_rule
         );
         println!(
-            "{:<10} {:<24} {:>7} {:>7} {:>7} {:>11} {:>7} {:>13}",
-            "chip", "model", "frames", "starts", "silent", "error [px]", "lost", "latency [us]"
+            "{:<10} {:<24} {:>7} {:>7} {:>7} {:>11} {:>11} {:>7} {:>13}",
+            "chip",
+            "model",
+            "frames",
+            "starts",
+            "silent",
+            "error [px]",
+            "answered",
+            "lost",
+            "latency [us]"
         );
         for r in &rows {
             match &r.track {
                 Some(t) => println!(
-                    "{:<10} {:<24} {:>7} {:>7} {:>7} {:>11} {:>7} {:>13}",
+                    "{:<10} {:<24} {:>7} {:>7} {:>7} {:>11} {:>11} {:>7} {:>13}",
                     r.chip,
                     r.model,
                     t.frames,
                     t.starts,
                     t.silent_frames,
                     t.mean_error_px
+                        .map(|e| format!("{e:.2}"))
+                        .unwrap_or_else(|| "-".into()),
+                    t.answered_error_px
                         .map(|e| format!("{e:.2}"))
                         .unwrap_or_else(|| "-".into()),
                     t.lost_frames,
@@ -184,7 +195,8 @@ pub fn run_track(a: TrackArgs) -> anyhow::Result<Outcome> {
                 ),
             }
         }
-        println!("lost: frames more than half the ROI (32 px for 64 x 64) from the ball; starts: trajectories begun on their ground-truth start region.");
+        println!("error: tracker to ball over tracked frames (a silent output holds the position); answered: over frames with an answer only;");
+        println!("lost: frames more than half the ROI from the ball; starts: trajectories begun on their ground-truth start region.");
     }
     Ok(if ok { Outcome::Ok } else { Outcome::Rejected })
 }

@@ -37,7 +37,7 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 20_000)]
     pub frames: usize,
     /// Passes over the training set.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 20)]
     pub epochs: usize,
     /// Samples per gradient step.
     #[arg(long, default_value_t = 32)]
@@ -45,9 +45,14 @@ pub struct TrainArgs {
     /// Adam learning rate.
     #[arg(long, default_value_t = 2e-3)]
     pub lr: f32,
-    /// Shuffling seed.
+    /// Shuffling (and shift) seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Largest random translation of each training frame, px per axis (0: frames as cut).
+    /// The default lets the detector find a ball off the ROI's centre, which it meets when
+    /// the ROI follows its own answers (`neurochip track`).
+    #[arg(long, default_value_t = 8)]
+    pub shift_px: usize,
     /// Chip the trained network is checked on (detection error with both DynapCNN rules).
     #[arg(long, default_value = "speck2f")]
     pub chip: String,
@@ -204,6 +209,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
         batch: a.batch,
         lr: a.lr,
         seed: a.seed,
+        shift_px: a.shift_px,
         ..TrainConfig::default()
     };
     if !a.json {

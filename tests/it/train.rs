@@ -108,6 +108,9 @@ fn fit(threads: usize, samples: &[Sample], val: &[Sample]) -> (Vec<f32>, f64, f6
         epochs: 8,
         batch: 16,
         lr: 1e-2,
+        // Small shifts: the blobs stay inside the 16 x 16 frame, and the shifts' draws are
+        // part of what must not depend on the thread count.
+        shift_px: 2,
         ..TrainConfig::default()
     };
     let pool = rayon::ThreadPoolBuilder::new()
