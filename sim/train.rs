@@ -52,6 +52,10 @@ pub struct TrainConfig {
     /// ROI follows its own answers sees the ball further from the centre than frames
     /// centred by the ground truth show.
     pub shift_px: usize,
+    /// Weight of the paper's extra loss term, the sum over weight layers of each layer's
+    /// largest absolute weight (it keeps outliers from coarsening the 8-bit quantisation,
+    /// and a neuron from being driven past several thresholds by one event); 0 leaves it out.
+    pub weight_max_penalty: f32,
 }
 
 impl Default for TrainConfig {
@@ -64,6 +68,7 @@ impl Default for TrainConfig {
             sigma_px: 1.5,
             peak: 4.0,
             shift_px: 8,
+            weight_max_penalty: 0.0,
         }
     }
 }
@@ -522,6 +527,20 @@ impl Trainer {
                     }
                 }
                 let scale = 1.0 / chunk.len() as f32;
+                if cfg.weight_max_penalty > 0.0 {
+                    // d/dw of max |w| is sign(w) at the largest (first, on ties).
+                    for st in &self.stages {
+                        let w = &self.params[st.w.0..st.w.0 + st.w.1];
+                        if let Some((i, &v)) =
+                            w.iter()
+                                .enumerate()
+                                .reduce(|a, b| if b.1.abs() > a.1.abs() { b } else { a })
+                        {
+                            loss += (cfg.weight_max_penalty * v.abs()) as f64 * chunk.len() as f64;
+                            grad[st.w.0 + i] += cfg.weight_max_penalty * v.signum() / scale;
+                        }
+                    }
+                }
                 t += 1;
                 let (c1, c2) = (1.0 - b1.powi(t), 1.0 - b2.powi(t));
                 for (((p, g), m), v) in self

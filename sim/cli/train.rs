@@ -53,6 +53,10 @@ pub struct TrainArgs {
     /// the ROI follows its own answers (`neurochip track`).
     #[arg(long, default_value_t = 8)]
     pub shift_px: usize,
+    /// Weight of the loss term on each layer's largest absolute weight (the paper's weight
+    /// normalisation); 0 leaves it out.
+    #[arg(long, default_value_t = 0.0)]
+    pub weight_max_penalty: f32,
     /// Chip the trained network is checked on (detection error with both DynapCNN rules).
     #[arg(long, default_value = "speck2f")]
     pub chip: String,
@@ -210,6 +214,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
         lr: a.lr,
         seed: a.seed,
         shift_px: a.shift_px,
+        weight_max_penalty: a.weight_max_penalty,
         ..TrainConfig::default()
     };
     if !a.json {

@@ -142,6 +142,37 @@ fn training_learns_and_is_identical_for_any_thread_count() {
 }
 
 #[test]
+fn the_weight_max_term_shrinks_each_layers_largest_weight() {
+    let train = blobs(200, 3);
+    let largest = |penalty: f32| {
+        let mut t = Trainer::new(&blob_net()).unwrap();
+        let cfg = TrainConfig {
+            epochs: 4,
+            batch: 16,
+            lr: 1e-2,
+            shift_px: 0,
+            weight_max_penalty: penalty,
+            ..TrainConfig::default()
+        };
+        t.fit(&train, &[], &cfg, |_| {}).unwrap();
+        let mut net = blob_net();
+        t.store(&mut net);
+        net.layers
+            .iter()
+            .filter_map(|l| l.weight.as_ref())
+            .map(|w| w.data.iter().fold(0f32, |m, &v| m.max(v.abs())))
+            .collect::<Vec<f32>>()
+    };
+    let (free, held) = (largest(0.0), largest(0.5));
+    for (a, b) in free.iter().zip(&held) {
+        assert!(
+            b < a,
+            "largest weights without the term {free:?}, with it {held:?}"
+        );
+    }
+}
+
+#[test]
 fn weights_file_round_trips_through_a_model() {
     let d = tempdir("train-npz");
     let src = std::fs::read_to_string(root().join("models/ball-dynapcnn.toml")).unwrap();
