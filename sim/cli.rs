@@ -4,6 +4,7 @@ use clap::{Parser, Subcommand};
 
 pub mod map;
 pub mod run;
+pub mod table;
 pub mod trace;
 pub mod track;
 pub mod train;
@@ -43,6 +44,8 @@ pub enum Command {
     Train(train::TrainArgs),
     /// The paper's experiment, closed loop: the ROI follows each simulated chip's answers.
     Track(track::TrackArgs),
+    /// The paper's results tables from simulation (Markdown, LaTeX, CSV or JSON).
+    Table(table::TableArgs),
 }
 
 pub fn dispatch(cli: Cli) -> anyhow::Result<Outcome> {
@@ -55,5 +58,6 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<Outcome> {
         Command::Synth(a) => trace::run_synth(a),
         Command::Train(a) => train::run_train(a),
         Command::Track(a) => track::run_track(a),
+        Command::Table(a) => table::run_table(a),
     }
 }

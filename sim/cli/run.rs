@@ -91,11 +91,11 @@ pub struct Input {
 }
 
 /// Reads a ground-truth CSV, errors naming the file and line.
-fn load_truth(path: &Path) -> anyhow::Result<GroundTruth> {
+pub(super) fn load_truth(path: &Path) -> anyhow::Result<GroundTruth> {
     Ok(GroundTruth::load(path)?)
 }
 
-fn default_gt(input: &Path, gt: &Option<PathBuf>) -> Option<PathBuf> {
+pub(super) fn default_gt(input: &Path, gt: &Option<PathBuf>) -> Option<PathBuf> {
     match gt {
         Some(g) => Some(resolve_model(g)),
         None if input == Path::new(DEFAULT_TRACE) => Some(resolve_model(Path::new(DEFAULT_GT))),
@@ -423,7 +423,7 @@ pub struct Simulated {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn simulate(
+pub(super) fn simulate(
     chip: &ChipSpec,
     net: &Network,
     inputs: &[Input],

@@ -159,3 +159,48 @@ fn compare_shows_all_three_chips_with_paper_values() {
     }
     assert_eq!(rows[2]["steps"], 20);
 }
+
+#[test]
+fn table_renders_the_paper_rows_in_every_format() {
+    let r = neurochip(&["table", "--frames", "20", "--format", "json"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let v: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
+    let rows = v["rows"].as_array().unwrap();
+    // DynapCNN twice (sinabs's rule and the chip's), Akida and Loihi 2 once.
+    let keys: Vec<(String, String)> = rows
+        .iter()
+        .map(|r| {
+            (
+                r["chip"].as_str().unwrap().into(),
+                r["rule"].as_str().unwrap().into(),
+            )
+        })
+        .collect();
+    let want = [
+        ("speck2f", "sinabs"),
+        ("speck2f", "chip"),
+        ("akd1000", "chip"),
+        ("loihi2", "chip"),
+    ];
+    assert_eq!(keys, want.map(|(a, b)| (a.to_string(), b.to_string())));
+    assert_eq!(rows[1]["paper_error_px"], 1.59);
+    assert_eq!(rows[3]["steps"], 20);
+    assert_eq!(rows[1]["inference_ms"]["n"], 20);
+    assert!(rows[1]["error_px"]["mean"].as_f64().unwrap() > 0.0);
+    let csv = neurochip(&["table", "--frames", "20", "--format", "csv"]).stdout;
+    let lines: Vec<&str> = csv.lines().collect();
+    assert_eq!(lines.len(), 5, "{csv}");
+    assert!(lines.iter().all(|l| l.split(',').count() == 10), "{csv}");
+    let tex = neurochip(&["table", "--frames", "20", "--format", "latex"]).stdout;
+    assert!(
+        tex.contains("\\begin{tabular}") && tex.contains("ball-dynapcnn-trained"),
+        "{tex}"
+    );
+    assert!(!tex.contains("ball_") && tex.contains("$\\pm$"), "{tex}");
+    let md = neurochip(&["table", "--frames", "20"]).stdout;
+    assert_eq!(
+        md.lines().filter(|l| l.starts_with("| speck2f")).count(),
+        2,
+        "{md}"
+    );
+}

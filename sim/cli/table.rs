@@ -1,0 +1,239 @@
+//! `neurochip table`: the seed paper's results tables (detection error, inference time,
+//! energy, power per chip and neuron rule) from simulation, with the paper's measurements
+//! beside them, as Markdown, LaTeX, CSV or JSON for a paper or a script.
+
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+
+use super::map::{load_chip, load_model, DEFAULT_PAIRS};
+use super::run::{default_gt, load_inputs, load_truth, simulate, DEFAULT_TRACE, PAPER};
+use super::Outcome;
+use neurochip::chip::Family;
+use neurochip::engine::DynapRule;
+use neurochip::map::AkidaMode;
+
+/// Arguments of `neurochip table`.
+#[derive(Debug, clap::Args)]
+pub struct TableArgs {
+    /// Recording (or `.npy` frames) every chip is fed.
+    #[arg(long, default_value = DEFAULT_TRACE)]
+    pub input: PathBuf,
+    /// Ground truth for a recording (default: the shipped rally's, for the shipped rally).
+    #[arg(long)]
+    pub gt: Option<PathBuf>,
+    /// Frames to take (the paper's test set has 531).
+    #[arg(long, default_value_t = 531)]
+    pub frames: usize,
+    /// Output format.
+    #[arg(long, default_value = "markdown", value_parser = ["markdown", "latex", "csv", "json"])]
+    pub format: String,
+}
+
+/// The seed paper's detection errors (Table II): in simulation and on the chip, px.
+const PAPER_ERRORS: &[(&str, f64, f64)] = &[
+    ("speck2f", 1.55, 1.59),
+    ("akd1000", 1.44, 1.44),
+    ("loihi2", 1.57, 1.57),
+];
+
+/// Mean and sample standard deviation.
+#[derive(Debug, Clone, Copy, Serialize)]
+struct Stat {
+    mean: f64,
+    sd: f64,
+    n: usize,
+}
+
+fn stat(v: &[f64]) -> Option<Stat> {
+    let n = v.len();
+    if n == 0 {
+        return None;
+    }
+    let mean = v.iter().sum::<f64>() / n as f64;
+    let sd = if n > 1 {
+        (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt()
+    } else {
+        0.0
+    };
+    Some(Stat { mean, sd, n })
+}
+
+/// One row: a chip, its model and one neuron rule.
+#[derive(Debug, Serialize)]
+struct Row {
+    chip: String,
+    model: String,
+    /// `chip` (the chip's own arithmetic), or `sinabs` (DynapCNN's training-time rule).
+    rule: &'static str,
+    steps: usize,
+    /// Whether the chip takes the network.
+    ok: bool,
+    error_px: Option<Stat>,
+    inference_ms: Option<Stat>,
+    energy_uj: Option<Stat>,
+    power_mw: Option<Stat>,
+    paper_error_px: Option<f64>,
+    paper_inference_ms: Option<f64>,
+    paper_power_mw: Option<f64>,
+}
+
+fn rows(a: &TableArgs) -> anyhow::Result<Vec<Row>> {
+    let gt = default_gt(&a.input, &a.gt);
+    let truth = gt.as_deref().map(load_truth).transpose()?;
+    let mut rows = Vec::new();
+    for &(chip_name, model_file) in DEFAULT_PAIRS {
+        let chip = load_chip(chip_name)?;
+        let net = load_model(Path::new(model_file))?;
+        let inputs = load_inputs(&a.input, gt.as_deref(), a.frames.max(1), net.input)?;
+        let rules: &[(DynapRule, &str)] = match chip.family {
+            Family::Dynapcnn(_) => &[(DynapRule::Sinabs, "sinabs"), (DynapRule::Chip, "chip")],
+            _ => &[(DynapRule::Chip, "chip")],
+        };
+        let paper = PAPER.iter().find(|p| p.0 == chip.name);
+        let paper_err = PAPER_ERRORS.iter().find(|p| p.0 == chip.name);
+        for &(rule, rule_name) in rules {
+            let o = simulate(
+                &chip,
+                &net,
+                &inputs,
+                truth.as_ref(),
+                None,
+                rule,
+                AkidaMode::AllNps,
+                0,
+            )?;
+            let on_chip = rule_name == "chip";
+            let mut row = Row {
+                chip: chip.name.clone(),
+                model: net.name.clone(),
+                rule: rule_name,
+                steps: 0,
+                ok: o.placement.ok,
+                error_px: None,
+                inference_ms: None,
+                energy_uj: None,
+                power_mw: None,
+                paper_error_px: paper_err.map(|p| if on_chip { p.2 } else { p.1 }),
+                paper_inference_ms: paper.filter(|_| on_chip).map(|p| p.1),
+                paper_power_mw: paper.filter(|_| on_chip).map(|p| p.2),
+            };
+            if let Some(r) = &o.report {
+                row.steps = r.steps;
+                let inf = &r.inferences;
+                row.inference_ms =
+                    stat(&inf.iter().map(|i| i.latency_us * 1e-3).collect::<Vec<_>>());
+                row.energy_uj = stat(&inf.iter().map(|i| i.energy_uj).collect::<Vec<_>>());
+                row.power_mw = stat(&inf.iter().map(|i| i.power_mw).collect::<Vec<_>>());
+            }
+            if let Some(d) = &o.detection {
+                row.error_px = stat(&d.errors_px.iter().flatten().copied().collect::<Vec<_>>());
+            }
+            rows.push(row);
+        }
+    }
+    Ok(rows)
+}
+
+const HEADERS: [&str; 10] = [
+    "chip",
+    "model",
+    "rule",
+    "steps",
+    "error [px]",
+    "paper error [px]",
+    "inference [ms]",
+    "paper inference [ms]",
+    "energy [uJ]",
+    "power [mW] (paper)",
+];
+
+/// The cells of a row, `pm` joining a mean and its deviation.
+fn cells(r: &Row, pm: &str, dash: &str) -> Vec<String> {
+    let s = |v: Option<Stat>, d: usize| {
+        v.map(|v| format!("{:.d$}{pm}{:.d$}", v.mean, v.sd))
+            .unwrap_or_else(|| dash.into())
+    };
+    let f = |v: Option<f64>, d: usize| v.map(|v| format!("{v:.d$}")).unwrap_or_else(|| dash.into());
+    let power = match (r.power_mw, r.paper_power_mw) {
+        (Some(p), Some(q)) => format!("{:.2} ({q:.1})", p.mean),
+        (Some(p), None) => format!("{:.2}", p.mean),
+        _ => dash.into(),
+    };
+    vec![
+        r.chip.clone(),
+        r.model.clone(),
+        r.rule.to_string(),
+        if r.ok {
+            r.steps.to_string()
+        } else {
+            "rejected".into()
+        },
+        s(r.error_px, 2),
+        f(r.paper_error_px, 2),
+        s(r.inference_ms, 3),
+        f(r.paper_inference_ms, 2),
+        s(r.energy_uj, 3),
+        power,
+    ]
+}
+
+fn render(rows: &[Row], format: &str, source: &str) -> anyhow::Result<String> {
+    let caption = format!(
+        "Simulated on neurochip from {source} ({} frames); the paper's values (Ziegler et al., Tables II-III) beside them. Mean {} sample standard deviation over frames.",
+        rows.first()
+            .and_then(|r| r.inference_ms.map(|s| s.n))
+            .unwrap_or(0),
+        if format == "latex" { "$\\pm$" } else { "+-" }
+    );
+    Ok(match format {
+        "json" => serde_json::to_string_pretty(&serde_json::json!({
+            "source": source,
+            "rows": rows,
+        }))?,
+        "csv" => {
+            let mut out = HEADERS.join(",") + "\n";
+            for r in rows {
+                out += &cells(r, " +- ", "").join(",");
+                out.push('\n');
+            }
+            out
+        }
+        "latex" => {
+            let esc = |s: &str| s.replace('_', "\\_");
+            let mut out = String::from("\\begin{table}[t]\n  \\centering\n");
+            out += &format!("  \\caption{{{}}}\n", esc(&caption));
+            out += "  \\begin{tabular}{lllrrrrrrr}\n    \\hline\n    ";
+            out += &HEADERS.join(" & ");
+            out += " \\\\\n    \\hline\n";
+            for r in rows {
+                let c: Vec<String> = cells(r, " $\\pm$ ", "--").iter().map(|s| esc(s)).collect();
+                out += &format!("    {} \\\\\n", c.join(" & "));
+            }
+            out += "    \\hline\n  \\end{tabular}\n\\end{table}\n";
+            out
+        }
+        _ => {
+            let mut out = format!("| {} |\n", HEADERS.join(" | "));
+            out += &format!("|{}\n", "---|".repeat(HEADERS.len()));
+            for r in rows {
+                out += &format!("| {} |\n", cells(r, " ± ", "-").join(" | "));
+            }
+            out += &format!("\n{caption}\n");
+            out
+        }
+    })
+}
+
+pub fn run_table(a: TableArgs) -> anyhow::Result<Outcome> {
+    let rows = rows(&a)?;
+    print!(
+        "{}",
+        render(&rows, &a.format, &a.input.display().to_string())?
+    );
+    Ok(if rows.iter().all(|r| r.ok) {
+        Outcome::Ok
+    } else {
+        Outcome::Rejected
+    })
+}
