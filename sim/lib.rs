@@ -15,6 +15,10 @@
 //! through cores and mesh with integer time and integer counters; [`report`] multiplies the
 //! counters by the chip's energy table; [`dense`] is the frame-based reference that tests
 //! compare the engine with, exactly.
+//!
+//! [`train`] fits an IF ball detector's weights by backpropagation through the float network
+//! one sinabs step computes; [`track`] runs a detector closed loop over a recording, the
+//! region of interest following the chip's own answers, as the seed paper's system does.
 #![warn(missing_docs)]
 
 pub mod chip;
