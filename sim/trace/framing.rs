@@ -10,9 +10,10 @@
 //! outside. [`Tracker`] offers simple position estimators; [`NpyWriter`] stores frames.
 
 use std::fs::File;
-use std::io::{self, BufRead, BufReader, BufWriter, Seek, SeekFrom, Write};
+use std::io::{self, BufWriter, Seek, SeekFrom, Write};
 use std::path::Path;
 
+use super::truth::GroundTruth;
 use super::{Event, Geometry};
 
 /// Longest run of empty frames emitted across a gap in the events (100 s of 1 ms frames).
@@ -255,34 +256,17 @@ pub enum Tracker {
 }
 
 impl Tracker {
-    /// Reads a `neurochip synth` ground-truth CSV (`t_us,x_px,y_px,...,visible,...`).
+    /// Reads a ground-truth CSV (see [`GroundTruth::load`]); its visible rows are the track.
     pub fn from_gt_csv(path: &Path) -> io::Result<Tracker> {
-        let f = BufReader::new(File::open(path)?);
-        let mut rows = Vec::new();
-        for (i, line) in f.lines().enumerate() {
-            let line = line?;
-            if i == 0 || line.trim().is_empty() {
-                continue;
-            }
-            let c: Vec<&str> = line.split(',').collect();
-            let bad = || {
-                io::Error::new(
-                    io::ErrorKind::InvalidData,
-                    format!("{}: line {}: not t_us,x_px,y_px,...", path.display(), i + 1),
-                )
-            };
-            if c.len() < 3 {
-                return Err(bad());
-            }
-            let t: u64 = c[0].trim().parse().map_err(|_| bad())?;
-            let x: f32 = c[1].trim().parse().map_err(|_| bad())?;
-            let y: f32 = c[2].trim().parse().map_err(|_| bad())?;
-            let visible = c.get(4).map(|v| v.trim() != "0").unwrap_or(true);
-            if visible {
-                rows.push((t, x, y));
-            }
-        }
-        Ok(Tracker::GroundTruth(rows))
+        let g = GroundTruth::load(path)
+            .map_err(|e| io::Error::new(io::ErrorKind::InvalidData, e.to_string()))?;
+        Ok(Tracker::GroundTruth(
+            g.rows
+                .iter()
+                .filter(|r| r.visible)
+                .map(|r| (r.t_us, r.x as f32, r.y as f32))
+                .collect(),
+        ))
     }
 
     /// The position to centre the next window on, given the frame just completed.

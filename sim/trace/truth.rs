@@ -50,15 +50,22 @@ pub struct GroundTruth {
 }
 
 impl GroundTruth {
-    /// Reads a ground-truth CSV (header line first).
+    /// Reads a ground-truth CSV: `t_us,x_px,y_px` and optionally `radius_px`, `visible`
+    /// (`0` or `1`; absent means visible) and `flight`. A first line that does not start
+    /// with a number is a header.
     pub fn load(path: &Path) -> Result<GroundTruth, TruthError> {
         let text = std::fs::read_to_string(path).map_err(|e| TruthError::Io {
             file: path.to_path_buf(),
             reason: e.to_string(),
         })?;
         let mut rows: Vec<TruthRow> = Vec::new();
-        for (n, line) in text.lines().enumerate().skip(1) {
+        let mut first = true;
+        for (n, line) in text.lines().enumerate() {
             if line.trim().is_empty() {
+                continue;
+            }
+            let f: Vec<&str> = line.split(',').map(str::trim).collect();
+            if std::mem::take(&mut first) && f[0].parse::<u64>().is_err() {
                 continue;
             }
             let bad = |reason: String| TruthError::Row {
@@ -66,8 +73,7 @@ impl GroundTruth {
                 line: n + 1,
                 reason,
             };
-            let f: Vec<&str> = line.split(',').map(str::trim).collect();
-            if f.len() < 5 {
+            if f.len() < 3 {
                 return Err(bad(format!("{} fields", f.len())));
             }
             let num = |i: usize, what: &str| -> Result<f64, TruthError> {
@@ -82,6 +88,14 @@ impl GroundTruth {
             if rows.last().is_some_and(|r| r.t_us > t_us) {
                 return Err(bad(format!("time {t_us} goes back")));
             }
+            if f.len() > 3 && !f[3].is_empty() {
+                num(3, "radius_px")?;
+            }
+            let visible = match f.get(4).copied() {
+                None | Some("1") => true,
+                Some("0") => false,
+                Some(v) => return Err(bad(format!("visible `{v}` is neither 0 nor 1"))),
+            };
             let flight = match f.get(5) {
                 Some(s) => Some(
                     s.parse::<i64>()
@@ -93,22 +107,27 @@ impl GroundTruth {
                 t_us,
                 x: num(1, "x_px")?,
                 y: num(2, "y_px")?,
-                visible: f[4] == "1",
+                visible,
                 flight,
             });
         }
         Ok(GroundTruth { rows })
     }
 
-    /// The row nearest to time `t` if it shows the ball and lies within 1 ms of `t`.
-    pub fn row_at(&self, t: u64) -> Option<&TruthRow> {
+    /// The row nearest to time `t`, visible or not, if it lies within `max_gap_us` of `t`.
+    pub fn nearest(&self, t: u64, max_gap_us: u64) -> Option<&TruthRow> {
         let i = self.rows.partition_point(|r| r.t_us < t);
         let near = [i.checked_sub(1), Some(i)]
             .into_iter()
             .flatten()
             .filter_map(|j| self.rows.get(j))
             .min_by_key(|r| r.t_us.abs_diff(t))?;
-        (near.visible && near.t_us.abs_diff(t) <= 1000).then_some(near)
+        (near.t_us.abs_diff(t) <= max_gap_us).then_some(near)
+    }
+
+    /// The row nearest to time `t` if it shows the ball and lies within 1 ms of `t`.
+    pub fn row_at(&self, t: u64) -> Option<&TruthRow> {
+        self.nearest(t, 1000).filter(|r| r.visible)
     }
 
     /// The visible ball centre nearest to time `t` (within 1 ms).
@@ -151,7 +170,21 @@ mod tests {
         assert!(e.contains(":3:") && e.contains("x_px"), "{e}");
         let e = load("h\n10,1,2,3,1\n5,1,2,3,1\n").unwrap_err().to_string();
         assert!(e.contains(":3:") && e.contains("goes back"), "{e}");
-        let e = load("h\n10,1,2\n").unwrap_err().to_string();
+        let e = load("h\n10,1\n").unwrap_err().to_string();
         assert!(e.contains(":2:"), "{e}");
+        let e = load("h\n10,1,2,3,true\n").unwrap_err().to_string();
+        assert!(e.contains(":2:") && e.contains("visible"), "{e}");
+        let e = load("h\n10,1,2,inf,1\n").unwrap_err().to_string();
+        assert!(e.contains("radius_px"), "{e}");
+    }
+
+    #[test]
+    fn header_and_optional_columns() {
+        // No header, three columns: every row counts, visible.
+        let g = load("0,1,2\n1000,3,4\n").unwrap();
+        assert_eq!(g.rows.len(), 2);
+        assert!(g.rows.iter().all(|r| r.visible && r.flight.is_none()));
+        assert_eq!(g.nearest(2500, 1000), None);
+        assert_eq!(g.nearest(1900, 1000).map(|r| r.x), Some(3.0));
     }
 }
