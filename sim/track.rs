@@ -15,7 +15,7 @@ use crate::engine::{Engine, EngineError, Frame as EngineFrame};
 use crate::model::Shape;
 use crate::report::Output;
 use crate::trace::framing::{Framer, FramerConfig};
-use crate::trace::truth::GroundTruth;
+use crate::trace::truth::{GroundTruth, MATCH_US};
 use crate::trace::{Reader, TraceError};
 
 /// Why tracking stopped.
@@ -39,8 +39,9 @@ pub struct TrackFrame {
     pub t_us: u64,
     /// Trajectory number from the ground truth (`-1` when the file has none).
     pub flight: i64,
-    /// Ground-truth ball centre, sensor pixels.
-    pub truth: [f64; 2],
+    /// Ground-truth ball centre, sensor pixels (`None` where the truth has no row within
+    /// [`MATCH_US`] of the frame's middle: the tracker runs on, unscored).
+    pub truth: Option<[f64; 2]>,
     /// Where the tracker puts the ball after this frame, sensor pixels: the detector's
     /// answer, or after a silent output the position it held (`None` on the start frame of
     /// a trajectory, where the ROI is put on the start region instead).
@@ -58,7 +59,8 @@ pub struct TrackFrame {
 pub struct FlightSummary {
     /// Trajectory number.
     pub flight: i64,
-    /// Frames tracked (all but the start frame).
+    /// Frames tracked and scored against the truth (all but the start frame, where the
+    /// truth has a row).
     pub frames: usize,
     /// Mean tracking error over them, px.
     pub mean_error_px: Option<f64>,
@@ -73,6 +75,8 @@ pub struct FlightSummary {
 pub struct Track {
     /// Frames tracked (in view, not a trajectory's start frame).
     pub frames: usize,
+    /// Of these, frames the truth labels (the error is measured on these).
+    pub scored_frames: usize,
     /// Of these, frames with a silent output (position and ROI held).
     pub silent_frames: usize,
     /// Trajectory starts (ROI put on the ground truth).
@@ -93,7 +97,7 @@ pub struct Track {
 }
 
 /// Runs `eng` closed-loop over the recording `reader` with ground truth `truth`, for at most
-/// `max_frames` frames in view.
+/// `max_frames` tracked frames (start frames not counted).
 pub fn track(
     reader: &mut Reader,
     eng: &Engine,
@@ -125,20 +129,28 @@ pub fn track(
     // The trajectory being followed, if any, and where the tracker has the ball.
     let mut following: Option<i64> = None;
     let mut pos = [0f64; 2];
+    let mut tracked = 0usize;
     let mut failed: Option<TrackError> = None;
     let mut on_frame = |f: &crate::trace::framing::Frame| -> Option<(f32, f32)> {
-        if failed.is_some() || frames.len() >= max_frames {
+        if failed.is_some() || tracked >= max_frames {
             return None;
         }
-        let Some(row) = truth.row_at(f.t_start_us + f.window_us / 2) else {
-            following = None;
-            return None;
+        // A trajectory ends where the truth says the ball is out of view; where the truth
+        // is silent (sparse labels) a trajectory being followed runs on, unscored.
+        let row = truth.nearest(f.t_start_us + f.window_us / 2, MATCH_US);
+        let flight = match (row, following) {
+            (Some(r), _) if !r.visible => {
+                following = None;
+                return None;
+            }
+            (Some(r), _) => r.flight.unwrap_or(-1),
+            (None, Some(id)) => id,
+            (None, None) => return None,
         };
-        let flight = row.flight.unwrap_or(-1);
         let mut tf = TrackFrame {
             t_us: f.t_start_us,
             flight,
-            truth: [row.x, row.y],
+            truth: row.map(|r| [r.x, r.y]),
             estimate: None,
             silent: false,
             error_px: None,
@@ -146,12 +158,14 @@ pub fn track(
         };
         if following != Some(flight) {
             // A new trajectory: the next window goes on its start region.
+            let r = row?;
             following = Some(flight);
-            pos = [row.x, row.y];
+            pos = [r.x, r.y];
             starts += 1;
             frames.push(tf);
-            return Some((row.x as f32, row.y as f32));
+            return Some((r.x as f32, r.y as f32));
         }
+        tracked += 1;
         let data = f.pixels.iter().map(|&p| p as u32).collect();
         let result = EngineFrame::new(shape, data)
             .map_err(TrackError::from)
@@ -182,7 +196,7 @@ pub fn track(
             }
         };
         tf.estimate = Some(pos);
-        tf.error_px = Some((pos[0] - row.x).hypot(pos[1] - row.y));
+        tf.error_px = tf.truth.map(|g| (pos[0] - g[0]).hypot(pos[1] - g[1]));
         frames.push(tf);
         next
     };
@@ -233,7 +247,8 @@ fn summarise(track: Vec<TrackFrame>, starts: usize, size: u16) -> Track {
         })
         .collect();
     Track {
-        frames: tracked.len(),
+        frames: track.iter().filter(|f| f.latency_us.is_some()).count(),
+        scored_frames: tracked.len(),
         silent_frames: track.iter().filter(|f| f.silent).count(),
         starts,
         mean_error_px: mean(&tracked),

@@ -849,6 +849,13 @@ pub fn save_npz(net: &Network, path: &Path) -> Result<(), TrainError> {
             w.finish().map_err(io)?;
         }
     }
+    // Closed explicitly: dropping the archive would swallow the error of writing its
+    // central directory (a full disk), leaving a corrupt file behind a success.
+    let mut file = npz
+        .zip_writer()
+        .finish()
+        .map_err(|e| io(std::io::Error::other(e)))?;
+    std::io::Write::flush(&mut file).map_err(io)?;
     Ok(())
 }
 

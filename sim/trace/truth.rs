@@ -4,6 +4,11 @@
 
 use std::path::{Path, PathBuf};
 
+/// How far a label may lie from the middle of a 1 ms frame and still describe it: half the
+/// frame. Millisecond labels always have one this close; a label further away describes
+/// another frame, where the ball was elsewhere.
+pub const MATCH_US: u64 = 500;
+
 /// One labelled instant.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TruthRow {
@@ -125,12 +130,12 @@ impl GroundTruth {
         (near.t_us.abs_diff(t) <= max_gap_us).then_some(near)
     }
 
-    /// The row nearest to time `t` if it shows the ball and lies within 1 ms of `t`.
+    /// The row nearest to time `t` if it shows the ball and lies within [`MATCH_US`] of `t`.
     pub fn row_at(&self, t: u64) -> Option<&TruthRow> {
-        self.nearest(t, 1000).filter(|r| r.visible)
+        self.nearest(t, MATCH_US).filter(|r| r.visible)
     }
 
-    /// The visible ball centre nearest to time `t` (within 1 ms).
+    /// The visible ball centre nearest to time `t` (within [`MATCH_US`]).
     pub fn at(&self, t: u64) -> Option<(f64, f64)> {
         self.row_at(t).map(|r| (r.x, r.y))
     }
@@ -154,12 +159,13 @@ mod tests {
     }
 
     #[test]
-    fn nearest_visible_row_within_a_millisecond() {
+    fn nearest_visible_row_within_half_a_frame() {
         let g = load("t_us,x_px,y_px,radius_px,visible,flight\n0,1,2,3,0,-1\n1000,10,20,3,1,0\n2000,11,21,3,1,0\n").unwrap();
         assert_eq!(g.at(0), None);
         assert_eq!(g.at(1400), Some((10.0, 20.0)));
         assert_eq!(g.at(1600), Some((11.0, 21.0)));
-        assert_eq!(g.at(3001), None);
+        assert_eq!(g.at(2500), Some((11.0, 21.0)));
+        assert_eq!(g.at(2501), None);
         assert_eq!(g.row_at(2000).unwrap().flight, Some(0));
         assert_eq!(g.first_visible(), Some((10.0, 20.0)));
     }

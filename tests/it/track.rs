@@ -30,6 +30,7 @@ fn column_row_detector() -> neurochip::model::Network {
 fn blob_recording(
     dir: &std::path::Path,
     flights: &[(u64, u64, u64, u64, u16)],
+    label_every_ms: u64,
 ) -> (std::path::PathBuf, GroundTruth) {
     let g = Geometry {
         width: 320,
@@ -60,7 +61,9 @@ fn blob_recording(
                         }
                     }
                 }
-                csv += &format!("{},{}.5,{}.5,1.5,1,{id}\n", ms * 1000 + 500, cx, y);
+                if ms % label_every_ms == 0 {
+                    csv += &format!("{},{}.5,{}.5,1.5,1,{id}\n", ms * 1000 + 500, cx, y);
+                }
             }
             None => {
                 // A noise event keeps time moving between flights.
@@ -85,7 +88,8 @@ fn blob_recording(
 fn the_roi_follows_the_detector_through_each_flight() {
     let d = tempdir("track");
     // Flight 0: 30 ms rightwards at 2 px/ms; a gap; flight 1 elsewhere, 20 ms standing still.
-    let (rec, truth) = blob_recording(&d, &[(2, 31, 60, 2, 100), (40, 59, 250, 0, 60)]);
+    let flights = [(2, 31, 60, 2, 100), (40, 59, 250, 0, 60)];
+    let (rec, truth) = blob_recording(&d, &flights, 1);
     let chip = neurochip::chip::load("speck2f").unwrap();
     let net = column_row_detector();
     let layout = Layout::sequential(&chip, &net).unwrap();
@@ -115,6 +119,17 @@ fn the_roi_follows_the_detector_through_each_flight() {
         assert_eq!(t.flights[0].frames, 29);
         assert!(t.mean_latency_us.unwrap() > 0.0);
     }
+    // Labels every 5 ms only: a trajectory starts on its first label (ms 5 and ms 40) and
+    // runs on between labels, scored only where one exists.
+    let (rec, truth) = blob_recording(&d, &flights, 5);
+    let eng = Engine::new(&chip, &net, &layout, &RunOptions::default()).unwrap();
+    let mut r = Reader::open(&rec, &OpenOptions::default()).unwrap();
+    let t = neurochip::track::track(&mut r, &eng, &truth, 10_000).unwrap();
+    assert_eq!(t.starts, 2);
+    assert_eq!(t.frames, 26 + 19);
+    assert_eq!(t.scored_frames, 5 + 3);
+    assert_eq!(t.lost_frames, 0);
+    assert!((t.mean_error_px.unwrap() - 2f64.sqrt()).abs() < 1e-9);
 }
 
 #[test]
@@ -128,7 +143,11 @@ fn track_cli_runs_the_shipped_detectors() {
     assert_eq!(speck["chip"], "speck2f");
     assert!(speck["frames"].as_u64().unwrap() > 100, "{speck}");
     assert!(speck["mean_error_px"].as_f64().is_some());
-    assert_eq!(speck["track"].as_array().unwrap().len(), 300);
+    assert_eq!(speck["frames"], 300);
+    assert_eq!(
+        speck["track"].as_array().unwrap().len(),
+        300 + speck["starts"].as_u64().unwrap() as usize
+    );
     let r = neurochip(&["track", "--gt", "no/such.csv"]);
     assert_eq!(r.code, 2);
     assert!(r.stderr.contains("no/such.csv"), "{}", r.stderr);

@@ -198,6 +198,25 @@ fn weights_file_round_trips_through_a_model() {
     }
 }
 
+/// A full disk must fail the save, not leave a corrupt file behind a success.
+#[cfg(target_os = "linux")]
+#[test]
+fn saving_to_a_full_disk_is_an_error() {
+    let full = std::path::Path::new("/dev/full");
+    if full.exists() {
+        // Small enough to sit in the write buffer until the archive is closed.
+        let tiny = network(
+            "tiny",
+            Shape::new(1, 1, 2),
+            vec![layer("l", linear(2), msif(1.0))],
+            0,
+            |_, _| 0.5,
+        );
+        let e = save_npz(&tiny, full).unwrap_err().to_string();
+        assert!(e.contains("/dev/full"), "{e}");
+    }
+}
+
 #[test]
 fn only_if_chains_train() {
     let net = neurochip::model::load(&root().join("models/ball-loihi2.toml")).unwrap();
