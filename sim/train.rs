@@ -479,6 +479,22 @@ impl Trainer {
                 s.input.len()
             )));
         }
+        let half = self.out.len() / 2;
+        let frame = self.stages[0].input;
+        if half != frame.w || half != frame.h {
+            return Err(TrainError::Data(format!(
+                "the readout has {half} x and {half} y neurons, the frame is {} x {}: each population needs one neuron per pixel column or row",
+                frame.w, frame.h
+            )));
+        }
+        if let Some(s) = train.iter().chain(val).find(|s| {
+            !s.target.iter().all(|v| v.is_finite()) || !s.input.iter().all(|v| v.is_finite())
+        }) {
+            return Err(TrainError::Data(format!(
+                "a sample holds a value that is not finite (target {:?})",
+                s.target
+            )));
+        }
         if cfg.batch == 0 || cfg.lr.is_nan() || cfg.lr <= 0.0 {
             return Err(TrainError::Data(
                 "batch must be at least 1 and the learning rate positive".into(),
@@ -496,19 +512,23 @@ impl Trainer {
             let mut batches = 0usize;
             for chunk in order.chunks(cfg.batch) {
                 // Shifts are drawn in sample order, before the parallel part.
+                let input = self.stages[0].input;
                 let shifts: Vec<(isize, isize)> = chunk
                     .iter()
-                    .map(|_| {
+                    .map(|&i| {
                         let s = cfg.shift_px.min(1 << 16) as i64;
                         if s == 0 {
-                            (0, 0)
-                        } else {
-                            let mut d = || rng.random_range(-s..=s) as isize;
-                            (d(), d())
+                            return (0, 0);
                         }
+                        // Drawn within what keeps the target inside the frame.
+                        let mut d = |t: f32, n: usize| {
+                            let p = (t.floor() as i64).clamp(0, n as i64 - 1);
+                            rng.random_range(-s.min(p)..=s.min(n as i64 - 1 - p)) as isize
+                        };
+                        let [tx, ty] = train[i].target;
+                        (d(tx, input.w), d(ty, input.h))
                     })
                     .collect();
-                let input = self.stages[0].input;
                 let per: Vec<(f64, Vec<f32>)> = chunk
                     .par_iter()
                     .zip(&shifts)

@@ -223,8 +223,18 @@ pub fn training_samples(
         .collect())
 }
 
-/// Mean detection error, px, of `net` simulated on `chip` over a recording with ground truth
-/// (`None` when the chip rejects the network or no frame had a decoded output).
+/// How a network did on a simulated chip over a recording with ground truth.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct ChipCheck {
+    /// Whether the chip takes the network.
+    pub ok: bool,
+    /// Mean detection error over answered frames, px.
+    pub error_px: Option<f64>,
+    /// Frames without an answer.
+    pub silent_frames: usize,
+}
+
+/// Detection error of `net` simulated on `chip` over a recording with ground truth.
 pub fn simulated_error_px(
     chip: &ChipSpec,
     net: &Network,
@@ -232,7 +242,7 @@ pub fn simulated_error_px(
     gt: &Path,
     max_frames: usize,
     rule: DynapRule,
-) -> anyhow::Result<Option<f64>> {
+) -> anyhow::Result<ChipCheck> {
     let inputs = load_inputs(input, Some(gt), max_frames, net.input)?;
     let truth = load_truth(&resolve_model(gt))?;
     let o = simulate(
@@ -245,7 +255,11 @@ pub fn simulated_error_px(
         AkidaMode::AllNps,
         0,
     )?;
-    Ok(o.detection.and_then(|d| d.mean_error_px))
+    Ok(ChipCheck {
+        ok: o.placement.ok,
+        error_px: o.detection.as_ref().and_then(|d| d.mean_error_px),
+        silent_frames: o.detection.as_ref().map_or(0, |d| d.silent_frames),
+    })
 }
 
 fn load_npy(path: &Path, shape: Shape) -> anyhow::Result<Vec<Input>> {
@@ -384,21 +398,37 @@ fn default_steps(chip: &ChipSpec) -> usize {
 /// Detection error in sensor pixels, where ground truth exists.
 #[derive(Debug, Clone, Serialize)]
 pub struct Detection {
-    /// Frames with a visible ball in the ground truth.
+    /// Frames with a visible ball in the ground truth and an answer from the detector.
     pub frames: usize,
-    /// Mean distance between the output (argmax x, y in the ROI) and the true centre, px.
+    /// Mean distance between the output (argmax x, y in the ROI) and the true centre, px,
+    /// over those frames.
     pub mean_error_px: Option<f64>,
-    /// Per frame, px (null where there is no truth or no output).
+    /// Frames with a visible ball where the output was silent (no spike in the x or the y
+    /// population): no answer, so not in the mean (an argmax of zeros would score the
+    /// ROI's corner).
+    pub silent_frames: usize,
+    /// Per frame, px (null where there is no truth or no answer).
     pub errors_px: Vec<Option<f64>>,
 }
 
+/// Whether both populations of a ball readout spiked.
+fn answered(counts: &[i64]) -> bool {
+    let (x, y) = counts.split_at(counts.len() / 2);
+    x.iter().any(|&c| c > 0) && y.iter().any(|&c| c > 0)
+}
+
 fn detection(inputs: &[Input], report: &RunReport, truth: &GroundTruth) -> Detection {
+    let mut silent = 0;
     let errors: Vec<Option<f64>> = inputs
         .iter()
         .zip(&report.inferences)
         .map(|(inp, inf)| {
             let (ox, oy) = inp.origin?;
             let (gx, gy) = truth.at(inp.t_start_us? + 500)?;
+            if !answered(&inf.output.counts) {
+                silent += 1;
+                return None;
+            }
             let (x, y) = (inf.output.x?, inf.output.y?);
             // Pixel x of the ROI covers [x0 + x, x0 + x + 1): its centre is + 0.5.
             Some((ox as f64 + x as f64 + 0.5 - gx).hypot(oy as f64 + y as f64 + 0.5 - gy))
@@ -408,6 +438,7 @@ fn detection(inputs: &[Input], report: &RunReport, truth: &GroundTruth) -> Detec
     Detection {
         frames: got.len(),
         mean_error_px: (!got.is_empty()).then(|| got.iter().sum::<f64>() / got.len() as f64),
+        silent_frames: silent,
         errors_px: errors,
     }
 }
@@ -546,11 +577,21 @@ fn run_table(r: &RunReport, o: &Simulated, input: &Path) -> String {
         s += &format!("  last output (x, y)      {:>10}\n", format!("({x}, {y})"));
     }
     if let Some(d) = &o.detection {
-        if let Some(e) = d.mean_error_px {
-            s += &format!(
-                "  detection error         {:>10.2} px mean over {} frames\n",
-                e, d.frames
-            );
+        let silent = match d.silent_frames {
+            0 => String::new(),
+            n => format!(" ({n} silent frames without an answer)"),
+        };
+        match d.mean_error_px {
+            Some(e) => {
+                s += &format!(
+                    "  detection error         {:>10.2} px mean over {} frames{silent}\n",
+                    e, d.frames
+                )
+            }
+            None if d.silent_frames > 0 => {
+                s += &format!("  detection error                n/a: no answer{silent}\n")
+            }
+            None => {}
         }
     }
     s += "  per layer:\n";

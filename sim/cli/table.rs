@@ -70,6 +70,8 @@ struct Row {
     /// Whether the chip takes the network.
     ok: bool,
     error_px: Option<Stat>,
+    /// Frames without an answer (a silent population), not in `error_px`.
+    silent_frames: usize,
     inference_ms: Option<Stat>,
     energy_uj: Option<Stat>,
     power_mw: Option<Stat>,
@@ -79,13 +81,14 @@ struct Row {
 }
 
 fn rows(a: &TableArgs) -> anyhow::Result<Vec<Row>> {
+    anyhow::ensure!(a.frames >= 1, "--frames must be at least 1");
     let gt = default_gt(&a.input, &a.gt);
     let truth = gt.as_deref().map(load_truth).transpose()?;
     let mut rows = Vec::new();
     for &(chip_name, model_file) in DEFAULT_PAIRS {
         let chip = load_chip(chip_name)?;
         let net = load_model(Path::new(model_file))?;
-        let inputs = load_inputs(&a.input, gt.as_deref(), a.frames.max(1), net.input)?;
+        let inputs = load_inputs(&a.input, gt.as_deref(), a.frames, net.input)?;
         let rules: &[(DynapRule, &str)] = match chip.family {
             Family::Dynapcnn(_) => &[(DynapRule::Sinabs, "sinabs"), (DynapRule::Chip, "chip")],
             _ => &[(DynapRule::Chip, "chip")],
@@ -111,6 +114,7 @@ fn rows(a: &TableArgs) -> anyhow::Result<Vec<Row>> {
                 steps: 0,
                 ok: o.placement.ok,
                 error_px: None,
+                silent_frames: 0,
                 inference_ms: None,
                 energy_uj: None,
                 power_mw: None,
@@ -128,6 +132,7 @@ fn rows(a: &TableArgs) -> anyhow::Result<Vec<Row>> {
             }
             if let Some(d) = &o.detection {
                 row.error_px = stat(&d.errors_px.iter().flatten().copied().collect::<Vec<_>>());
+                row.silent_frames = d.silent_frames;
             }
             rows.push(row);
         }
@@ -135,12 +140,13 @@ fn rows(a: &TableArgs) -> anyhow::Result<Vec<Row>> {
     Ok(rows)
 }
 
-const HEADERS: [&str; 10] = [
+const HEADERS: [&str; 11] = [
     "chip",
     "model",
     "rule",
     "steps",
     "error [px]",
+    "silent",
     "paper error [px]",
     "inference [ms]",
     "paper inference [ms]",
@@ -170,6 +176,7 @@ fn cells(r: &Row, pm: &str, dash: &str) -> Vec<String> {
             "rejected".into()
         },
         s(r.error_px, 2),
+        r.silent_frames.to_string(),
         f(r.paper_error_px, 2),
         s(r.inference_ms, 3),
         f(r.paper_inference_ms, 2),
@@ -184,7 +191,7 @@ fn render(rows: &[Row], format: &str, source: &str) -> anyhow::Result<String> {
         rows.first()
             .and_then(|r| r.inference_ms.map(|s| s.n))
             .unwrap_or(0),
-        if format == "latex" { "$\\pm$" } else { "+-" }
+        if format == "latex" { "PLUSMINUS" } else { "+-" }
     );
     Ok(match format {
         "json" => serde_json::to_string_pretty(&serde_json::json!({
@@ -192,22 +199,68 @@ fn render(rows: &[Row], format: &str, source: &str) -> anyhow::Result<String> {
             "rows": rows,
         }))?,
         "csv" => {
-            let mut out = HEADERS.join(",") + "\n";
+            // Numbers only, one per column, for scripts.
+            let mut out = String::from("chip,model,rule,steps,ok,error_px,error_px_sd,silent_frames,paper_error_px,inference_ms,inference_ms_sd,paper_inference_ms,energy_uj,energy_uj_sd,power_mw,power_mw_sd,paper_power_mw\n");
+            let m = |v: Option<Stat>| {
+                v.map(|s| (s.mean.to_string(), s.sd.to_string()))
+                    .unwrap_or_default()
+            };
+            let o = |v: Option<f64>| v.map(|v| v.to_string()).unwrap_or_default();
             for r in rows {
-                out += &cells(r, " +- ", "").join(",");
+                let (e, esd) = m(r.error_px);
+                let (t, tsd) = m(r.inference_ms);
+                let (en, ensd) = m(r.energy_uj);
+                let (p, psd) = m(r.power_mw);
+                let quoted = |s: &str| {
+                    if s.contains([',', '"', '\n']) {
+                        format!("\"{}\"", s.replace('"', "\"\""))
+                    } else {
+                        s.to_string()
+                    }
+                };
+                out += &[
+                    quoted(&r.chip),
+                    quoted(&r.model),
+                    r.rule.to_string(),
+                    r.steps.to_string(),
+                    r.ok.to_string(),
+                    e,
+                    esd,
+                    r.silent_frames.to_string(),
+                    o(r.paper_error_px),
+                    t,
+                    tsd,
+                    o(r.paper_inference_ms),
+                    en,
+                    ensd,
+                    p,
+                    psd,
+                    o(r.paper_power_mw),
+                ]
+                .join(",");
                 out.push('\n');
             }
             out
         }
         "latex" => {
-            let esc = |s: &str| s.replace('_', "\\_");
+            // The cells' own markup ($\pm$) goes in after escaping.
+            let esc = latex_escape;
             let mut out = String::from("\\begin{table}[t]\n  \\centering\n");
-            out += &format!("  \\caption{{{}}}\n", esc(&caption));
-            out += "  \\begin{tabular}{lllrrrrrrr}\n    \\hline\n    ";
+            out += &format!(
+                "  \\caption{{{}}}\n",
+                esc(&caption).replace("PLUSMINUS", "$\\pm$")
+            );
+            out += &format!(
+                "  \\begin{{tabular}}{{lll{}}}\n    \\hline\n    ",
+                "r".repeat(HEADERS.len() - 3)
+            );
             out += &HEADERS.join(" & ");
             out += " \\\\\n    \\hline\n";
             for r in rows {
-                let c: Vec<String> = cells(r, " $\\pm$ ", "--").iter().map(|s| esc(s)).collect();
+                let c: Vec<String> = cells(r, " PLUSMINUS ", "--")
+                    .iter()
+                    .map(|s| esc(s).replace(" PLUSMINUS ", " $\\pm$ "))
+                    .collect();
                 out += &format!("    {} \\\\\n", c.join(" & "));
             }
             out += "    \\hline\n  \\end{tabular}\n\\end{table}\n";
@@ -223,6 +276,24 @@ fn render(rows: &[Row], format: &str, source: &str) -> anyhow::Result<String> {
             out
         }
     })
+}
+
+/// `s` with LaTeX's special characters escaped.
+fn latex_escape(s: &str) -> String {
+    let mut out = String::with_capacity(s.len());
+    for c in s.chars() {
+        match c {
+            '\\' => out += "\\textbackslash{}",
+            '~' => out += "\\textasciitilde{}",
+            '^' => out += "\\textasciicircum{}",
+            '&' | '%' | '$' | '#' | '_' | '{' | '}' => {
+                out.push('\\');
+                out.push(c);
+            }
+            _ => out.push(c),
+        }
+    }
+    out
 }
 
 pub fn run_table(a: TableArgs) -> anyhow::Result<Outcome> {

@@ -66,7 +66,15 @@ struct TrackReport {
 }
 
 pub fn run_track(a: TrackArgs) -> anyhow::Result<Outcome> {
+    anyhow::ensure!(a.frames >= 1, "--frames must be at least 1");
     let input = resolve_model(&a.input);
+    anyhow::ensure!(
+        !input
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("npy")),
+        "{}: tracking needs an event recording (a `.npy` holds frames already cut)",
+        input.display()
+    );
     let gt = match &a.gt {
         Some(g) => resolve_model(g),
         None if a.input == std::path::Path::new(DEFAULT_TRACE) => {
@@ -81,6 +89,11 @@ pub fn run_track(a: TrackArgs) -> anyhow::Result<Outcome> {
         }
     };
     let truth = GroundTruth::load(&gt)?;
+    anyhow::ensure!(
+        truth.first_visible().is_some(),
+        "{}: the ground truth never shows the ball (no row with visible = 1)",
+        gt.display()
+    );
     let pairs: Vec<(String, PathBuf)> = match (&a.chip, &a.model) {
         (Some(c), Some(m)) => vec![(c.clone(), m.clone())],
         _ => DEFAULT_PAIRS
@@ -130,8 +143,14 @@ pub fn run_track(a: TrackArgs) -> anyhow::Result<Outcome> {
         let eng = Engine::new(&chip, &net, &layout, &opts)?;
         let mut reader = Reader::open(&input, &OpenOptions::default())
             .with_context(|| format!("cannot read {}", input.display()))?;
-        let t = track::track(&mut reader, &eng, &truth, a.frames.max(1))
-            .with_context(|| format!("tracking with {} on {}", net.name, chip.name))?;
+        let t = track::track(&mut reader, &eng, &truth, a.frames).with_context(|| {
+            format!(
+                "tracking {} with {} on {}",
+                input.display(),
+                net.name,
+                chip.name
+            )
+        })?;
         rows.push(TrackRow {
             chip: chip.name.clone(),
             model: net.name.clone(),
@@ -195,7 +214,7 @@ pub fn run_track(a: TrackArgs) -> anyhow::Result<Outcome> {
                 ),
             }
         }
-        println!("error: tracker to ball over tracked frames (a silent output holds the position); answered: over frames with an answer only;");
+        println!("columns: error = tracker to ball over tracked frames (a silent output holds the position); answered = over frames with an answer only;");
         println!("lost: frames more than half the ROI from the ball; starts: trajectories begun on their ground-truth start region.");
     }
     Ok(if ok { Outcome::Ok } else { Outcome::Rejected })

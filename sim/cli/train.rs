@@ -86,10 +86,16 @@ struct TrainReport {
     /// (its last known position, as in the paper), so the ball is never far from it.
     center_guess_error_px: Option<f64>,
     chip: String,
+    /// Whether the chip takes the network (when not, the two errors below are null).
+    chip_ok: bool,
     /// Detection error on the simulated chip, sinabs's time-stepped rule.
     chip_sinabs_error_px: Option<f64>,
+    /// Validation frames without an answer (a silent population) with sinabs's rule.
+    chip_sinabs_silent_frames: usize,
     /// The same with the chip's own event-driven rule.
     chip_rule_error_px: Option<f64>,
+    /// The same with the chip's rule.
+    chip_rule_silent_frames: usize,
     weights: String,
 }
 
@@ -177,6 +183,27 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
         a.lr.is_finite() && a.lr > 0.0,
         "--lr must be a positive number"
     );
+    anyhow::ensure!(
+        a.weight_max_penalty.is_finite() && a.weight_max_penalty >= 0.0,
+        "--weight-max-penalty must be a number >= 0"
+    );
+    anyhow::ensure!(a.frames >= 1, "--frames must be at least 1");
+    for (what, p) in [
+        ("--input", a.input.as_deref()),
+        ("--val", Some(a.val.as_path())),
+    ] {
+        if let Some(p) = p.filter(|p| p.extension().is_some_and(|e| e.eq_ignore_ascii_case("npy")))
+        {
+            anyhow::bail!(
+                "{what} {}: training needs a recording with ground truth (a `.npy` holds frames without where or when they were cut)",
+                p.display()
+            );
+        }
+    }
+    // Before the training, not after it: an unwritable output must not cost the run.
+    std::fs::File::create(&a.output)
+        .with_context(|| format!("cannot write {}", a.output.display()))?;
+    std::fs::remove_file(&a.output).ok();
     let chip = load_chip(&a.chip)?;
     let mut net = load_model(&a.model)?;
     let mut trainer = Trainer::new(&net).with_context(|| {
@@ -200,7 +227,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
             (temp.events.clone(), temp.gt.clone())
         }
     };
-    let frames = a.frames.max(1);
+    let frames = a.frames;
     let samples = training_samples(&input, &gt, frames, net.input)?;
     anyhow::ensure!(
         !samples.is_empty(),
@@ -257,8 +284,11 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
         center_guess_error_px: center_guess(&val, net.input),
         epochs,
         chip: chip.name.clone(),
-        chip_sinabs_error_px: sinabs,
-        chip_rule_error_px: chip_rule,
+        chip_ok: sinabs.ok,
+        chip_sinabs_error_px: sinabs.error_px,
+        chip_sinabs_silent_frames: sinabs.silent_frames,
+        chip_rule_error_px: chip_rule.error_px,
+        chip_rule_silent_frames: chip_rule.silent_frames,
         weights: a.output.display().to_string(),
     };
     if a.json {
@@ -268,15 +298,32 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
             v.map(|v| format!("{v:.2} px"))
                 .unwrap_or_else(|| "n/a".into())
         };
+        let on_chip = |c: &super::run::ChipCheck| match c.silent_frames {
+            0 => px(c.error_px),
+            n => format!("{} ({n} silent frames)", px(c.error_px)),
+        };
         println!("weights written to {}", a.output.display());
-        println!(
-            "validation detection error: float network {}, {} sinabs rule {}, chip rule {} (answering the ROI centre: {})",
-            px(report.val_error_px),
-            report.chip,
-            px(sinabs),
-            px(chip_rule),
-            px(report.center_guess_error_px)
-        );
+        if sinabs.ok {
+            println!(
+                "validation detection error: float network {}, {} sinabs rule {}, chip rule {} (answering the ROI centre: {})",
+                px(report.val_error_px),
+                report.chip,
+                on_chip(&sinabs),
+                on_chip(&chip_rule),
+                px(report.center_guess_error_px)
+            );
+        } else {
+            println!(
+                "validation detection error: float network {} (answering the ROI centre: {}); {} rejects the network (see `neurochip map`)",
+                px(report.val_error_px),
+                px(report.center_guess_error_px),
+                report.chip
+            );
+        }
     }
-    Ok(Outcome::Ok)
+    Ok(if sinabs.ok {
+        Outcome::Ok
+    } else {
+        Outcome::Rejected
+    })
 }

@@ -190,13 +190,31 @@ fn table_renders_the_paper_rows_in_every_format() {
     let csv = neurochip(&["table", "--frames", "20", "--format", "csv"]).stdout;
     let lines: Vec<&str> = csv.lines().collect();
     assert_eq!(lines.len(), 5, "{csv}");
-    assert!(lines.iter().all(|l| l.split(',').count() == 10), "{csv}");
-    let tex = neurochip(&["table", "--frames", "20", "--format", "latex"]).stdout;
+    assert!(lines.iter().all(|l| l.split(',').count() == 17), "{csv}");
+    // Numbers only: the speck2f chip-rule row's error and its deviation parse.
+    let cols: Vec<&str> = lines[2].split(',').collect();
     assert!(
-        tex.contains("\\begin{tabular}") && tex.contains("ball-dynapcnn-trained"),
+        cols[5].parse::<f64>().is_ok() && cols[6].parse::<f64>().is_ok(),
+        "{csv}"
+    );
+    // LaTeX: special characters of the input's path are escaped in the caption.
+    let d = tempdir("table % & #");
+    let root = crate::common::root();
+    std::fs::copy(root.join("traces/rally.raw"), d.join("r_1.raw")).unwrap();
+    std::fs::copy(root.join("traces/rally_gt.csv"), d.join("r_1_gt.csv")).unwrap();
+    let (rec, gt) = (d.join("r_1.raw"), d.join("r_1_gt.csv"));
+    let mut args = vec!["table", "--frames", "20", "--format", "latex", "--input"];
+    args.extend([rec.to_str().unwrap(), "--gt", gt.to_str().unwrap()]);
+    let tex = neurochip(&args).stdout;
+    assert!(
+        tex.contains(r"\begin{tabular}{lllrrrrrrrr}") && tex.contains("ball-dynapcnn-trained"),
         "{tex}"
     );
-    assert!(!tex.contains("ball_") && tex.contains("$\\pm$"), "{tex}");
+    assert!(
+        tex.contains(r"table \% \& \#") && tex.contains(r"r\_1.raw"),
+        "{tex}"
+    );
+    assert!(tex.contains(r"$\pm$"), "{tex}");
     let md = neurochip(&["table", "--frames", "20"]).stdout;
     assert_eq!(
         md.lines().filter(|l| l.starts_with("| speck2f")).count(),

@@ -275,8 +275,55 @@ fn train_cli_writes_weights_and_checks_them_on_the_chip() {
     let j: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
     assert_eq!(j["epochs"].as_array().unwrap().len(), 2);
     assert!(j["train_samples"].as_u64().unwrap() > 50, "{j}");
-    for k in ["val_error_px", "chip_sinabs_error_px", "chip_rule_error_px"] {
-        assert!(j[k].as_f64().is_some_and(|v| v.is_finite()), "{k}: {j}");
+    assert!(
+        j["val_error_px"].as_f64().is_some_and(|v| v.is_finite()),
+        "{j}"
+    );
+    assert_eq!(j["chip_ok"], true);
+    // Two epochs of 150 frames may leave the network silent: then every frame is counted
+    // silent and there is no error, never an error scored from a silent output.
+    let val = j["val_samples"].as_u64().unwrap();
+    for rule in ["chip_sinabs", "chip_rule"] {
+        let err = &j[format!("{rule}_error_px")];
+        let silent = j[format!("{rule}_silent_frames")].as_u64().unwrap();
+        assert!(silent <= val, "{j}");
+        assert_eq!(err.is_null(), silent == val, "{rule}: {j}");
     }
     assert!(out.exists());
+    // A chip that rejects the network: exit 1, said so.
+    let r = neurochip(&[
+        "train",
+        "--input",
+        rec.to_str().unwrap(),
+        "--val",
+        rec.to_str().unwrap(),
+        "--val-gt",
+        gt.to_str().unwrap(),
+        "--epochs",
+        "1",
+        "--frames",
+        "50",
+        "--chip",
+        "loihi2",
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(r.code, 1, "{}{}", r.stdout, r.stderr);
+    assert!(r.stdout.contains("rejects"), "{}", r.stdout);
+    for (bad, says) in [
+        (vec!["--epochs", "0"], "--epochs"),
+        (vec!["--frames", "0"], "--frames"),
+        (vec!["--weight-max-penalty=nan"], "--weight-max-penalty"),
+        (vec!["--input", "x.npy"], "x.npy"),
+        (vec!["-o", "/no/such/dir/w.npz"], "/no/such/dir/w.npz"),
+    ] {
+        let mut args = vec!["train"];
+        if !bad.contains(&"-o") {
+            args.extend(["-o", "w.npz"]);
+        }
+        args.extend(bad.iter().copied());
+        let r = neurochip(&args);
+        assert_eq!(r.code, 2, "{bad:?}: {}", r.stderr);
+        assert!(r.stderr.contains(says), "{bad:?}: {}", r.stderr);
+    }
 }
