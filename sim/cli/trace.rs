@@ -373,14 +373,9 @@ pub fn run_synth(a: SynthArgs) -> anyhow::Result<Outcome> {
         geometry: a.geometry,
         ..SynthConfig::default()
     };
-    let gt_path = a.gt.clone().unwrap_or_else(|| {
-        let stem = a
-            .output
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_else(|| "synth".into());
-        a.output.with_file_name(format!("{stem}_gt.csv"))
-    });
+    let gt_path =
+        a.gt.clone()
+            .unwrap_or_else(|| neurochip::trace::truth::gt_beside(&a.output));
     let ev = create(&a.output)?;
     let gt = create(&gt_path)?;
     let stats = synth::generate(&cfg, ev, gt)

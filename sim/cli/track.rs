@@ -7,11 +7,11 @@ use anyhow::Context;
 use serde::Serialize;
 
 use super::map::{load_chip, load_model, resolve_model, DEFAULT_PAIRS};
-use super::run::{layout_of, DEFAULT_GT, DEFAULT_TRACE};
+use super::run::{layout_of, DEFAULT_TRACE};
 use super::Outcome;
 use neurochip::engine::{DynapRule, Engine, RunOptions};
 use neurochip::map::{self, AkidaMode, MapOptions};
-use neurochip::trace::truth::GroundTruth;
+use neurochip::trace::truth::{gt_beside, GroundTruth};
 use neurochip::trace::{OpenOptions, Reader};
 use neurochip::track::{self, Track};
 
@@ -75,19 +75,10 @@ pub fn run_track(a: TrackArgs) -> anyhow::Result<Outcome> {
         "{}: tracking needs an event recording (a `.npy` holds frames already cut)",
         input.display()
     );
-    let gt = match &a.gt {
-        Some(g) => resolve_model(g),
-        None if a.input == std::path::Path::new(DEFAULT_TRACE) => {
-            resolve_model(std::path::Path::new(DEFAULT_GT))
-        }
-        None => {
-            let stem = input
-                .file_stem()
-                .map(|s| s.to_string_lossy().into_owned())
-                .unwrap_or_default();
-            input.with_file_name(format!("{stem}_gt.csv"))
-        }
-    };
+    let gt =
+        a.gt.as_deref()
+            .map(resolve_model)
+            .unwrap_or_else(|| gt_beside(&input));
     let truth = GroundTruth::load(&gt)?;
     anyhow::ensure!(
         truth.first_visible().is_some(),

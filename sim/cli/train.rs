@@ -11,6 +11,7 @@ use super::run::{simulated_error_px, training_samples, DEFAULT_GT, DEFAULT_TRACE
 use super::Outcome;
 use neurochip::engine::DynapRule;
 use neurochip::trace::synth::{self, SynthConfig};
+use neurochip::trace::truth::gt_beside;
 use neurochip::train::{self, EpochStat, TrainConfig, Trainer};
 
 /// Arguments of `neurochip train`.
@@ -113,9 +114,10 @@ impl TempRally {
     fn make() -> anyhow::Result<TempRally> {
         let dir = std::env::temp_dir();
         let stem = format!("neurochip-train-{}", std::process::id());
+        let events = dir.join(format!("{stem}.raw"));
         let r = TempRally {
-            events: dir.join(format!("{stem}.raw")),
-            gt: dir.join(format!("{stem}_gt.csv")),
+            gt: gt_beside(&events),
+            events,
         };
         // The shipped rally's settings, another seed and longer: the same kind of scene,
         // none of its frames.
@@ -160,14 +162,6 @@ fn center_guess(
             .sum::<f64>()
             / n as f64
     })
-}
-
-fn gt_beside(input: &Path) -> PathBuf {
-    let stem = input
-        .file_stem()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    input.with_file_name(format!("{stem}_gt.csv"))
 }
 
 pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {

@@ -9,6 +9,15 @@ use std::path::{Path, PathBuf};
 /// another frame, where the ball was elsewhere.
 pub const MATCH_US: u64 = 500;
 
+/// Where `neurochip synth` puts a recording's ground truth: beside it, `NAME_gt.csv`.
+pub fn gt_beside(recording: &Path) -> PathBuf {
+    let stem = recording
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "synth".into());
+    recording.with_file_name(format!("{stem}_gt.csv"))
+}
+
 /// One labelled instant.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TruthRow {
