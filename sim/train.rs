@@ -765,6 +765,44 @@ fn conv_bwd(
     }
 }
 
+/// A pooling layer's geometry: input and output shapes, window, stride, padding, and the
+/// divisor (the window's size for an average: PyTorch's default counts the padding).
+#[derive(Clone, Copy)]
+struct PoolGeo {
+    i: Shape,
+    o: Shape,
+    k: [usize; 2],
+    s: [usize; 2],
+    p: [usize; 2],
+    div: f32,
+}
+
+impl PoolGeo {
+    fn new(i: Shape, o: Shape, k: [usize; 2], s: [usize; 2], p: [usize; 2], avg: bool) -> Self {
+        let div = if avg { (k[0] * k[1]) as f32 } else { 1.0 };
+        PoolGeo { i, o, k, s, p, div }
+    }
+
+    /// Calls `visit(output index, input indices of its window)` for every output.
+    fn each(&self, mut visit: impl FnMut(usize, &mut dyn Iterator<Item = usize>)) {
+        let (i, o, k, s, p) = (self.i, self.o, self.k, self.s, self.p);
+        for c in 0..o.c {
+            for oy in 0..o.h {
+                for ox in 0..o.w {
+                    let mut taps = (0..k[0])
+                        .filter_map(|ky| tap(oy, s[0], p[0], ky, i.h))
+                        .flat_map(|iy| {
+                            (0..k[1])
+                                .filter_map(move |kx| tap(ox, s[1], p[1], kx, i.w))
+                                .map(move |ix| (c * i.h + iy) * i.w + ix)
+                        });
+                    visit((c * o.h + oy) * o.w + ox, &mut taps);
+                }
+            }
+        }
+    }
+}
+
 #[allow(clippy::too_many_arguments)]
 fn pool(
     i: Shape,
@@ -776,26 +814,8 @@ fn pool(
     x: &[f32],
     z: &mut [f32],
 ) {
-    // PyTorch's default counts the padding: an average always divides by the window.
-    let div = if avg { (k[0] * k[1]) as f32 } else { 1.0 };
-    for c in 0..o.c {
-        for oy in 0..o.h {
-            for ox in 0..o.w {
-                let mut sum = 0.0;
-                for ky in 0..k[0] {
-                    let Some(iy) = tap(oy, s[0], p[0], ky, i.h) else {
-                        continue;
-                    };
-                    for kx in 0..k[1] {
-                        if let Some(ix) = tap(ox, s[1], p[1], kx, i.w) {
-                            sum += x[(c * i.h + iy) * i.w + ix];
-                        }
-                    }
-                }
-                z[(c * o.h + oy) * o.w + ox] = sum / div;
-            }
-        }
-    }
+    let g = PoolGeo::new(i, o, k, s, p, avg);
+    g.each(|out, taps| z[out] = taps.map(|t| x[t]).sum::<f32>() / g.div);
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -809,27 +829,13 @@ fn pool_bwd(
     gz: &[f32],
     dx: &mut [f32],
 ) {
-    let div = if avg { (k[0] * k[1]) as f32 } else { 1.0 };
-    for c in 0..o.c {
-        for oy in 0..o.h {
-            for ox in 0..o.w {
-                let g = gz[(c * o.h + oy) * o.w + ox] / div;
-                if g == 0.0 {
-                    continue;
-                }
-                for ky in 0..k[0] {
-                    let Some(iy) = tap(oy, s[0], p[0], ky, i.h) else {
-                        continue;
-                    };
-                    for kx in 0..k[1] {
-                        if let Some(ix) = tap(ox, s[1], p[1], kx, i.w) {
-                            dx[(c * i.h + iy) * i.w + ix] += g;
-                        }
-                    }
-                }
-            }
+    let g = PoolGeo::new(i, o, k, s, p, avg);
+    g.each(|out, taps| {
+        let v = gz[out] / g.div;
+        if v != 0.0 {
+            taps.for_each(|t| dx[t] += v);
         }
-    }
+    });
 }
 
 /// Writes `net`'s weights as an `.npz` archive in PyTorch `state_dict` naming
