@@ -156,12 +156,7 @@ enum Step {
         p: [usize; 2],
     },
     Linear,
-    Pool {
-        k: [usize; 2],
-        s: [usize; 2],
-        p: [usize; 2],
-        avg: bool,
-    },
+    Pool(PoolGeo),
     Flatten,
 }
 
@@ -230,12 +225,20 @@ impl Trainer {
                 }
                 Op::Linear(_) => Step::Linear,
                 Op::Flatten => Step::Flatten,
-                Op::Pool(p) if p.kind != PoolKind::Max => Step::Pool {
+                Op::Pool(p) if p.kind != PoolKind::Max => Step::Pool(PoolGeo {
+                    i: layer.in_shape,
+                    o: layer.out_shape,
                     k: p.kernel,
                     s: p.stride,
                     p: pads(&p.padding, p.kernel, p.stride),
-                    avg: p.kind == PoolKind::Avg,
-                },
+                    // PyTorch's default counts the padding: an average always divides by
+                    // the window.
+                    div: if p.kind == PoolKind::Avg {
+                        (p.kernel[0] * p.kernel[1]) as f32
+                    } else {
+                        1.0
+                    },
+                }),
                 _ => {
                     return Err(unsupported(
                         net,
@@ -359,7 +362,9 @@ impl Trainer {
                             .sum();
                     }
                 }
-                Step::Pool { k, s, p, avg } => pool(st.input, st.output, k, s, p, avg, x, &mut z),
+                Step::Pool(g) => {
+                    g.each(|out, taps| z[out] = taps.map(|t| x[t]).sum::<f32>() / g.div)
+                }
                 Step::Flatten => z.copy_from_slice(x),
             }
             if st.b.1 > 0 {
@@ -436,9 +441,14 @@ impl Trainer {
                             }
                         }
                     }
-                    Step::Pool { k, s, p, avg } => {
+                    Step::Pool(g) => {
                         if need_dx {
-                            pool_bwd(st.input, st.output, k, s, p, avg, &gz, &mut dx)
+                            g.each(|out, taps| {
+                                let v = gz[out] / g.div;
+                                if v != 0.0 {
+                                    taps.for_each(|t| dx[t] += v);
+                                }
+                            });
                         }
                     }
                     Step::Flatten => {
@@ -766,8 +776,8 @@ fn conv_bwd(
 }
 
 /// A pooling layer's geometry: input and output shapes, window, stride, padding, and the
-/// divisor (the window's size for an average: PyTorch's default counts the padding).
-#[derive(Clone, Copy)]
+/// divisor of a window's sum (its size for an average, 1 for a sum).
+#[derive(Debug, Clone, Copy)]
 struct PoolGeo {
     i: Shape,
     o: Shape,
@@ -778,12 +788,8 @@ struct PoolGeo {
 }
 
 impl PoolGeo {
-    fn new(i: Shape, o: Shape, k: [usize; 2], s: [usize; 2], p: [usize; 2], avg: bool) -> Self {
-        let div = if avg { (k[0] * k[1]) as f32 } else { 1.0 };
-        PoolGeo { i, o, k, s, p, div }
-    }
-
-    /// Calls `visit(output index, input indices of its window)` for every output.
+    /// Calls `visit(output index, input indices of its window)` for every output; the
+    /// forward pass sums the window, the backward pass spreads the gradient over it.
     fn each(&self, mut visit: impl FnMut(usize, &mut dyn Iterator<Item = usize>)) {
         let (i, o, k, s, p) = (self.i, self.o, self.k, self.s, self.p);
         for c in 0..o.c {
@@ -801,41 +807,6 @@ impl PoolGeo {
             }
         }
     }
-}
-
-#[allow(clippy::too_many_arguments)]
-fn pool(
-    i: Shape,
-    o: Shape,
-    k: [usize; 2],
-    s: [usize; 2],
-    p: [usize; 2],
-    avg: bool,
-    x: &[f32],
-    z: &mut [f32],
-) {
-    let g = PoolGeo::new(i, o, k, s, p, avg);
-    g.each(|out, taps| z[out] = taps.map(|t| x[t]).sum::<f32>() / g.div);
-}
-
-#[allow(clippy::too_many_arguments)]
-fn pool_bwd(
-    i: Shape,
-    o: Shape,
-    k: [usize; 2],
-    s: [usize; 2],
-    p: [usize; 2],
-    avg: bool,
-    gz: &[f32],
-    dx: &mut [f32],
-) {
-    let g = PoolGeo::new(i, o, k, s, p, avg);
-    g.each(|out, taps| {
-        let v = gz[out] / g.div;
-        if v != 0.0 {
-            taps.for_each(|t| dx[t] += v);
-        }
-    });
 }
 
 /// Writes `net`'s weights as an `.npz` archive in PyTorch `state_dict` naming
