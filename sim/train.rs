@@ -150,13 +150,10 @@ impl Act {
 
 #[derive(Debug, Clone)]
 enum Step {
-    Conv {
-        k: [usize; 2],
-        s: [usize; 2],
-        p: [usize; 2],
-    },
+    Conv(Window),
     Linear,
-    Pool(PoolGeo),
+    /// The window, and the divisor of its sum (its size for an average, 1 for a sum).
+    Pool(Window, f32),
     Flatten,
 }
 
@@ -217,28 +214,32 @@ impl Trainer {
                     if c.groups != 1 || c.dilation != [1, 1] {
                         return Err(unsupported(net, l, "grouped or dilated convolution"));
                     }
-                    Step::Conv {
+                    Step::Conv(Window {
+                        i: layer.in_shape,
+                        o: layer.out_shape,
                         k: c.kernel,
                         s: c.stride,
                         p: pads(&c.padding, c.kernel, c.stride),
-                    }
+                    })
                 }
                 Op::Linear(_) => Step::Linear,
                 Op::Flatten => Step::Flatten,
-                Op::Pool(p) if p.kind != PoolKind::Max => Step::Pool(PoolGeo {
-                    i: layer.in_shape,
-                    o: layer.out_shape,
-                    k: p.kernel,
-                    s: p.stride,
-                    p: pads(&p.padding, p.kernel, p.stride),
+                Op::Pool(p) if p.kind != PoolKind::Max => Step::Pool(
+                    Window {
+                        i: layer.in_shape,
+                        o: layer.out_shape,
+                        k: p.kernel,
+                        s: p.stride,
+                        p: pads(&p.padding, p.kernel, p.stride),
+                    },
                     // PyTorch's default counts the padding: an average always divides by
                     // the window.
-                    div: if p.kind == PoolKind::Avg {
+                    if p.kind == PoolKind::Avg {
                         (p.kernel[0] * p.kernel[1]) as f32
                     } else {
                         1.0
                     },
-                }),
+                ),
                 _ => {
                     return Err(unsupported(
                         net,
@@ -351,7 +352,7 @@ impl Trainer {
             let mut z = vec![0f32; st.output.len()];
             let w = &self.params[st.w.0..st.w.0 + st.w.1];
             match st.step {
-                Step::Conv { k, s, p } => conv_fwd(st.input, st.output, k, s, p, w, x, &mut z),
+                Step::Conv(g) => conv_fwd(&g, w, x, &mut z),
                 Step::Linear => {
                     let n = x.len();
                     for (o, zo) in z.iter_mut().enumerate() {
@@ -362,8 +363,8 @@ impl Trainer {
                             .sum();
                     }
                 }
-                Step::Pool(g) => {
-                    g.each(|out, taps| z[out] = taps.map(|t| x[t]).sum::<f32>() / g.div)
+                Step::Pool(g, div) => {
+                    g.each(|out, taps| z[out] = taps.map(|t| x[t]).sum::<f32>() / div)
                 }
                 Step::Flatten => z.copy_from_slice(x),
             }
@@ -421,9 +422,7 @@ impl Trainer {
             {
                 let gw = &mut grad[st.w.0..st.w.0 + st.w.1];
                 match st.step {
-                    Step::Conv { k, s, p } => {
-                        conv_bwd(st.input, st.output, k, s, p, w, x, &gz, gw, &mut dx)
-                    }
+                    Step::Conv(g) => conv_bwd(&g, w, x, &gz, gw, &mut dx),
                     Step::Linear => {
                         let nin = x.len();
                         for (o, &go) in gz.iter().enumerate() {
@@ -441,10 +440,10 @@ impl Trainer {
                             }
                         }
                     }
-                    Step::Pool(g) => {
+                    Step::Pool(g, div) => {
                         if need_dx {
                             g.each(|out, taps| {
-                                let v = gz[out] / g.div;
+                                let v = gz[out] / div;
                                 if v != 0.0 {
                                     taps.for_each(|t| dx[t] += v);
                                 }
@@ -686,17 +685,8 @@ fn tap(o: usize, s: usize, p: usize, k: usize, n: usize) -> Option<usize> {
     (o * s + k).checked_sub(p).filter(|&i| i < n)
 }
 
-#[allow(clippy::too_many_arguments)]
-fn conv_fwd(
-    i: Shape,
-    o: Shape,
-    k: [usize; 2],
-    s: [usize; 2],
-    p: [usize; 2],
-    w: &[f32],
-    x: &[f32],
-    z: &mut [f32],
-) {
+fn conv_fwd(g: &Window, w: &[f32], x: &[f32], z: &mut [f32]) {
+    let (i, o, k, s, p) = (g.i, g.o, g.k, g.s, g.p);
     // Scattered from the non-zero inputs: event frames and spike maps are sparse.
     for c in 0..i.c {
         for iy in 0..i.h {
@@ -731,19 +721,8 @@ fn out_of(i: usize, k: usize, s: usize, p: usize, n: usize) -> Option<usize> {
     (t % s == 0 && t / s < n).then_some(t / s)
 }
 
-#[allow(clippy::too_many_arguments)]
-fn conv_bwd(
-    i: Shape,
-    o: Shape,
-    k: [usize; 2],
-    s: [usize; 2],
-    p: [usize; 2],
-    w: &[f32],
-    x: &[f32],
-    gz: &[f32],
-    gw: &mut [f32],
-    dx: &mut [f32],
-) {
+fn conv_bwd(g: &Window, w: &[f32], x: &[f32], gz: &[f32], gw: &mut [f32], dx: &mut [f32]) {
+    let (i, o, k, s, p) = (g.i, g.o, g.k, g.s, g.p);
     let need_dx = !dx.is_empty();
     for f in 0..o.c {
         for oy in 0..o.h {
@@ -775,19 +754,18 @@ fn conv_bwd(
     }
 }
 
-/// A pooling layer's geometry: input and output shapes, window, stride, padding, and the
-/// divisor of a window's sum (its size for an average, 1 for a sum).
+/// A convolution's or pooling's geometry: input and output shapes, window, stride and
+/// padding before each axis.
 #[derive(Debug, Clone, Copy)]
-struct PoolGeo {
+struct Window {
     i: Shape,
     o: Shape,
     k: [usize; 2],
     s: [usize; 2],
     p: [usize; 2],
-    div: f32,
 }
 
-impl PoolGeo {
+impl Window {
     /// Calls `visit(output index, input indices of its window)` for every output; the
     /// forward pass sums the window, the backward pass spreads the gradient over it.
     fn each(&self, mut visit: impl FnMut(usize, &mut dyn Iterator<Item = usize>)) {
@@ -869,7 +847,7 @@ mod tests {
             .collect();
         let x: Vec<f32> = (0..i.len()).map(|j| (j % 3) as f32).collect();
         let mut z = vec![0.0; o.len()];
-        conv_fwd(i, o, k, s, p, &w, &x, &mut z);
+        conv_fwd(&Window { i, o, k, s, p }, &w, &x, &mut z);
         for f in 0..o.c {
             for oy in 0..o.h {
                 for ox in 0..o.w {

@@ -1,7 +1,7 @@
 //! One inference: the event loop over the compiled layers.
 
 use super::core::{CoreServer, Counts};
-use super::mesh::MeshModel;
+use super::mesh::{MeshModel, Path};
 use super::program::{post_targets, PLayer};
 use super::queue::{Phase, Ps, Queue};
 use super::{Engine, Frame, FrameResult, Mode};
@@ -602,17 +602,13 @@ impl<'a> Sim<'a> {
             self.pend.resize_with(dests.len(), Pending::default);
         }
         for (k, d) in dests.iter().enumerate() {
-            let r = self.mesh.send_path(&d.path, depart, packets);
-            let sc = &mut self.ls[l].slot_counts[s];
-            sc.messages_out += packets;
-            sc.hops_ew += r.hops_ew;
-            sc.hops_ns += r.hops_ns;
+            let arrival = self.route(l, s, &d.path, depart, packets);
             let pend = &mut self.pend[k];
             if pend.events.capacity() == 0 {
                 pend.events = self.pool.pop().unwrap_or_default();
             }
             pend.events.extend_from_slice(out);
-            pend.groups.push((r.arrival, pend.events.len() as u32));
+            pend.groups.push((arrival, pend.events.len() as u32));
             if !eng.coalesce {
                 self.flush_one(l, s, k);
             }
@@ -655,6 +651,18 @@ impl<'a> Sim<'a> {
         );
     }
 
+    /// Charges `packets` messages from slot `s` of layer `l`, leaving at `depart`, to the
+    /// mesh along `path` and to the slot's counters; returns their arrival.
+    #[inline]
+    fn route(&mut self, l: usize, s: usize, path: &Path, depart: Ps, packets: u64) -> Ps {
+        let r = self.mesh.send_path(path, depart, packets);
+        let sc = &mut self.ls[l].slot_counts[s];
+        sc.messages_out += packets;
+        sc.hops_ew += r.hops_ew;
+        sc.hops_ns += r.hops_ns;
+        r.arrival
+    }
+
     /// Sends `events` (standing for `packets` messages) from slot `s` of layer `l`, leaving
     /// at `depart`, to every core of every consumer layer. The last destination gets the
     /// vector itself, the others copies.
@@ -663,11 +671,7 @@ impl<'a> Sim<'a> {
         let dests = &eng.dests[l][s];
         let mut events = Some(events);
         for (k, d) in dests.iter().enumerate() {
-            let r = self.mesh.send_path(&d.path, depart, packets);
-            let sc = &mut self.ls[l].slot_counts[s];
-            sc.messages_out += packets;
-            sc.hops_ew += r.hops_ew;
-            sc.hops_ns += r.hops_ns;
+            let arrival = self.route(l, s, &d.path, depart, packets);
             let batch = match &events {
                 Some(_) if k + 1 == dests.len() => events.take().unwrap_or_default(),
                 Some(ev) => {
@@ -678,7 +682,7 @@ impl<'a> Sim<'a> {
                 None => Vec::new(),
             };
             self.q.push(
-                r.arrival,
+                arrival,
                 Phase::Deliver,
                 Ev::Batch {
                     layer: d.layer,

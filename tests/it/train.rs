@@ -255,22 +255,20 @@ fn train_cli_writes_weights_and_checks_them_on_the_chip() {
     assert_eq!(r.code, 0, "{}", r.stderr);
     let gt = d.join("t_gt.csv");
     let out = d.join("w.npz");
-    let r = neurochip(&[
-        "train",
-        "--input",
-        rec.to_str().unwrap(),
-        "--val",
-        rec.to_str().unwrap(),
-        "--val-gt",
-        gt.to_str().unwrap(),
-        "--epochs",
-        "2",
-        "--frames",
-        "150",
-        "-o",
-        out.to_str().unwrap(),
-        "--json",
-    ]);
+    // Trains on the recording and validates on it too, with `extra` arguments.
+    let train = |extra: &[&str]| {
+        let (rec, gt, out) = (
+            rec.to_str().unwrap(),
+            gt.to_str().unwrap(),
+            out.to_str().unwrap(),
+        );
+        let mut args = vec![
+            "train", "--input", rec, "--val", rec, "--val-gt", gt, "-o", out,
+        ];
+        args.extend_from_slice(extra);
+        neurochip(&args)
+    };
+    let r = train(&["--epochs", "2", "--frames", "150", "--json"]);
     assert_eq!(r.code, 0, "{}", r.stderr);
     let j: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
     assert_eq!(j["epochs"].as_array().unwrap().len(), 2);
@@ -291,23 +289,7 @@ fn train_cli_writes_weights_and_checks_them_on_the_chip() {
     }
     assert!(out.exists());
     // A chip that rejects the network: exit 1, said so.
-    let r = neurochip(&[
-        "train",
-        "--input",
-        rec.to_str().unwrap(),
-        "--val",
-        rec.to_str().unwrap(),
-        "--val-gt",
-        gt.to_str().unwrap(),
-        "--epochs",
-        "1",
-        "--frames",
-        "50",
-        "--chip",
-        "loihi2",
-        "-o",
-        out.to_str().unwrap(),
-    ]);
+    let r = train(&["--epochs", "1", "--frames", "50", "--chip", "loihi2"]);
     assert_eq!(r.code, 1, "{}{}", r.stdout, r.stderr);
     assert!(r.stdout.contains("rejects"), "{}", r.stdout);
     for (bad, says) in [
