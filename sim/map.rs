@@ -200,6 +200,14 @@ pub struct GroupPlacement {
     pub sequence: Option<usize>,
     /// Akida hardware pass within its sequence (1-based; see [`akida_passes`]).
     pub pass: Option<usize>,
+    /// Akida: weight SRAM bytes on the layer's fullest NP (a CNP's share of the filters,
+    /// an FNP3's weights); `None` for the HRC and an FNP2 (weights in external memory).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub np_weight_bytes: Option<u64>,
+    /// Akida CNP: input SRAM bytes of the largest spatial part one NP holds (its rows and
+    /// columns with the kernel's overlap, all channels, at the input's bits).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub np_input_bytes: Option<u64>,
 }
 
 /// Mesh distance between two connected hardware layers.
@@ -360,6 +368,8 @@ fn skeleton(chip: &ChipSpec, net: &Network, groups: &[Group]) -> Placement {
             split_bound: None,
             sequence: None,
             pass: None,
+            np_weight_bytes: None,
+            np_input_bytes: None,
         })
         .collect();
     Placement {

@@ -83,9 +83,11 @@ pub fn run_map(a: MapArgs) -> anyhow::Result<Outcome> {
     if a.json {
         // `dt_s`: the NIR time step the model was read with (null: time constants in steps).
         let mut values = Vec::with_capacity(placements.len());
-        for p in &placements {
+        for (chip, p) in chips.iter().zip(&placements) {
             let mut v = serde_json::to_value(p)?;
             v["dt_s"] = serde_json::json!(a.dt);
+            // The text output's memory budget, for scripts.
+            v["memory_budget"] = serde_json::to_value(map::advice::budget(chip, p))?;
             values.push(v);
         }
         let text = if values.len() == 1 {
@@ -134,8 +136,23 @@ pub fn table(p: &Placement) -> String {
         .map(|m| format!(" (mode {m})"))
         .unwrap_or_default();
     s += &format!("{} on {}{}: {}\n", p.model, p.chip, mode, verdict);
+    // Columns as wide as the longest name (zoo layers such as `separable_12`).
+    let nw = p
+        .layers
+        .iter()
+        .map(|l| l.name.len())
+        .max()
+        .unwrap_or(0)
+        .max(10);
+    let kw = p
+        .layers
+        .iter()
+        .map(|l| l.kind.len())
+        .max()
+        .unwrap_or(0)
+        .max(8);
     s += &format!(
-        "  {:<10} {:<8} {:<16} {:>8} {:>8} {:>8} {:>6} {:>10} {:>7}  {}\n",
+        "  {:<nw$} {:<kw$} {:<16} {:>8} {:>8} {:>8} {:>6} {:>10} {:>7}  {}\n",
         "layer",
         "kind",
         "cores",
@@ -166,7 +183,7 @@ pub fn table(p: &Placement) -> String {
             format!("{} x{}", u.join("+"), l.np_types.len())
         };
         s += &format!(
-            "  {:<10} {:<8} {:<16} {:>8} {:>8} {:>8} {:>6} {:>10} {:>7}  {}\n",
+            "  {:<nw$} {:<kw$} {:<16} {:>8} {:>8} {:>8} {:>6} {:>10} {:>7}  {}\n",
             l.name,
             l.kind,
             cores_text(&l.cores),
@@ -256,8 +273,14 @@ pub fn budget_text(rows: &[neurochip::map::advice::Budget]) -> String {
     if rows.is_empty() {
         return String::new();
     }
+    let nw = rows
+        .iter()
+        .map(|b| b.layer.len())
+        .max()
+        .unwrap_or(0)
+        .max(10);
     let mut s = format!(
-        "  memory budget:\n  {:<10} {:<12} {:>10} {:>10} {:>7}\n",
+        "  memory budget:\n  {:<nw$} {:<12} {:>10} {:>10} {:>7}\n",
         "layer", "memory", "used", "limit", "use"
     );
     for b in rows {
@@ -268,7 +291,7 @@ pub fn budget_text(rows: &[neurochip::map::advice::Budget]) -> String {
         };
         let flag = if b.used > b.limit { "  OVER" } else { "" };
         s += &format!(
-            "  {:<10} {:<12} {:>10} {:>10} {:>7}{flag}\n",
+            "  {:<nw$} {:<12} {:>10} {:>10} {:>7}{flag}\n",
             b.layer, b.memory, b.used, b.limit, pct
         );
     }

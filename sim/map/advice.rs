@@ -156,7 +156,8 @@ pub struct Budget {
     /// Hardware layer.
     pub layer: String,
     /// Memory kind: `kernel`, `neuron`, `bias` (DynapCNN, words); `synapse` (Loihi, words
-    /// over the layer's cores), `neurons`, `input_axons`, `output_axons` (Loihi, per core).
+    /// over the layer's cores), `neurons`, `input_axons`, `output_axons` (Loihi, per core);
+    /// `np_weights`, `np_input` (Akida, bytes of weight and input SRAM on the fullest NP).
     pub memory: String,
     /// What the layer uses.
     pub used: u64,
@@ -165,8 +166,8 @@ pub struct Budget {
     pub limit: u64,
 }
 
-/// The per-layer memory budget of a placement, for the families whose mapper sizes
-/// memories (DynapCNN, Loihi); empty for Akida, whose NPs are counted instead.
+/// The per-layer memory budget of a placement: DynapCNN's core memories, Loihi's per-core
+/// memories and axon tables, Akida's NP weight and input SRAM (the fullest NP of a layer).
 pub fn budget(chip: &ChipSpec, p: &Placement) -> Vec<Budget> {
     let mut out = Vec::new();
     let mut push = |layer: &str, memory: &str, used: Option<u64>, limit: u64| {
@@ -237,7 +238,19 @@ pub fn budget(chip: &ChipSpec, p: &Placement) -> Vec<Budget> {
                 );
             }
         }
-        Family::Akida(_) => {}
+        Family::Akida(a) => {
+            for l in &p.layers {
+                push(
+                    &l.name,
+                    "np_weights",
+                    l.np_weight_bytes,
+                    a.np_weight_memory_bytes,
+                );
+                if let Some(sram) = a.np_input_memory_bytes {
+                    push(&l.name, "np_input", l.np_input_bytes, sram);
+                }
+            }
+        }
     }
     out
 }

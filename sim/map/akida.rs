@@ -28,6 +28,8 @@ enum Unit {
         spatial: usize,
         /// What one NP's filter memory depends on (see [`CnpMem::bytes`]).
         mem: CnpMem,
+        /// Input SRAM bytes of the largest spatial part on one NP.
+        input_bytes: u64,
     },
     /// A fully-connected layer on an FNP3 (on-chip weights) or an FNP2.
     Fnp {
@@ -68,6 +70,7 @@ fn unit_bytes(u: &Unit, filter_cap: usize) -> u64 {
             cap,
             spatial,
             mem,
+            ..
         } => {
             let blocks = filters.div_ceil(cap.min(filter_cap).max(1));
             let per = filters.div_ceil(blocks.max(1));
@@ -346,6 +349,12 @@ pub fn map(
         .map(|u| unit_bytes(u, chosen.filter_cap))
         .collect();
     p.resources.passes = Some(super::akida_passes::passes(a, &p.layers, &bytes));
+    for (gp, u) in p.layers.iter_mut().zip(&units) {
+        gp.np_weight_bytes = np_weight_bytes(u, chosen.filter_cap);
+        if let Unit::Cnp { input_bytes, .. } = *u {
+            gp.np_input_bytes = Some(input_bytes);
+        }
+    }
     if a.multi_pass && chosen.passes > 1 {
         p.notes.push(format!(
             "the network runs as {} hardware passes of one sequence: the NPs are reprogrammed between passes in every inference",
@@ -715,13 +724,14 @@ fn classify(
                 None => net.input_spec.bits,
                 Some(&src) => group_act_bits(net, &groups[src]).unwrap_or(32),
             };
-            let spatial = spatial_split(a, in_shape, k, in_bits);
+            let (spatial, input_bytes) = spatial_split(a, in_shape, k, in_bits);
             check_cnp_pools(a, &pools, c, in_shape, spatial, &mut push);
             Unit::Cnp {
                 filters,
                 cap,
                 spatial,
                 mem,
+                input_bytes,
             }
         }
         Op::Linear(l) => {
@@ -907,33 +917,32 @@ fn cnp_tap_bits8(k: usize, wb: u32) -> u64 {
 /// of overlap a split axis needs, fits the NP's input SRAM at `bits` per value. Probed on
 /// the akida 2.19.3 virtual AKD1000 (3x3 convs, 4-bit input): (100, 100, 64) -> 10 NPs (5 x 2),
 /// (100, 100, 256) -> 40, (16, 200, 256) -> 11, (64, 64, 8) -> 2, (32, 1000, 8) -> 4.
-fn spatial_split(a: &Akida, s: crate::model::Shape, k: usize, bits: u32) -> usize {
+/// Returns the NP count and the input bytes of the largest part (for the memory budget).
+fn spatial_split(a: &Akida, s: crate::model::Shape, k: usize, bits: u32) -> (usize, u64) {
     let min_h = s.h.div_ceil(a.cnp_max_width.max(1)).max(1);
     let min_w = s.w.div_ceil(a.cnp_max_height.max(1)).max(1);
-    let Some(sram) = a.np_input_memory_bytes else {
-        return min_h * min_w;
-    };
-    let fits = |nh: usize, nw: usize| {
+    let part_bytes = |nh: usize, nw: usize| {
         let halo = |n: usize| if n > 1 { k - 1 } else { 0 };
         let rows = s.h.div_ceil(nh) + halo(nh);
         let cols = s.w.div_ceil(nw) + halo(nw);
-        (rows * cols * s.c * bits as usize).div_ceil(8) as u64 <= sram
+        (rows * cols * s.c * bits as usize).div_ceil(8) as u64
     };
-    let mut best = usize::MAX;
+    let Some(sram) = a.np_input_memory_bytes else {
+        return (min_h * min_w, part_bytes(min_h, min_w));
+    };
+    let mut best: Option<(usize, u64)> = None;
     for nh in min_h..=s.h.max(1) {
-        if nh * min_w >= best {
+        if best.is_some_and(|(n, _)| nh * min_w >= n) {
             break;
         }
-        if let Some(nw) = (min_w..=s.w.max(1)).find(|&nw| fits(nh, nw)) {
-            best = best.min(nh * nw);
+        if let Some(nw) = (min_w..=s.w.max(1)).find(|&nw| part_bytes(nh, nw) <= sram) {
+            if best.is_none_or(|(n, _)| nh * nw < n) {
+                best = Some((nh * nw, part_bytes(nh, nw)));
+            }
         }
     }
     // An input too deep for any split: the weight memory rules refuse such layers anyway.
-    if best == usize::MAX {
-        s.h * s.w
-    } else {
-        best
-    }
+    best.unwrap_or((s.h * s.w, part_bytes(s.h.max(1), s.w.max(1))))
 }
 
 /// SRAM bytes `f` filters of a separable layer (depthwise `k x k` over `cin` channels, then
@@ -989,6 +998,24 @@ pub fn cnp_channel_words(k: usize, wb: u32, f: usize) -> u64 {
 /// an FNP ([`fnp3_bytes`]: `stored_bits` per weight).
 pub fn fnp_input_words(units: usize, wb: u32) -> u64 {
     (units as u64 * stored_bits(wb)).div_ceil(WORD_DATA_BITS)
+}
+
+/// Weight SRAM bytes on a placed unit's fullest NP, with at most `filter_cap` filters per
+/// CNP; `None` where no NP weight SRAM holds the weights (HRC, FNP2).
+fn np_weight_bytes(u: &Unit, filter_cap: usize) -> Option<u64> {
+    match *u {
+        Unit::Cnp {
+            filters, cap, mem, ..
+        } => {
+            let blocks = filters.div_ceil(cap.min(filter_cap).max(1));
+            Some(mem.bytes(filters.div_ceil(blocks.max(1))))
+        }
+        Unit::Fnp {
+            on_chip: true,
+            bytes,
+        } => Some(bytes),
+        _ => None,
+    }
 }
 
 /// Where one group landed: (sequence, NP ids, role, pass within the sequence).

@@ -106,6 +106,34 @@ fn map_prints_a_memory_budget_per_layer() {
     for kind in ["synapse", "neurons", "input_axons", "output_axons"] {
         assert_eq!(budget_rows(&r.stdout, kind), 4, "{kind}: {}", r.stdout);
     }
+    // Akida: the fullest NP's weight and input SRAM, in bytes. conv2 (3x3, 4 -> 4 filters,
+    // 4-bit) holds one filter per NP: filters go in groups of 8 at 37.5 bits a 3x3 tap set,
+    // 8 x 37.5 = 300 bits in one 800-bit block per input channel: 4 x 100 B = 400 B; its
+    // input, 16 x 16 x 4 channels at 4 bits, is 512 B. fc1 (256 -> 64, 4-bit, stored in 6
+    // bits): 64 x (192 + 16) = 13,312 B in 4-byte words of 48 data bits in 50: 13,868 B.
+    let r = neurochip(&[
+        "map",
+        "--chip",
+        "akd1000",
+        "--model",
+        "models/ball-akida.toml",
+    ]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let t = &r.stdout;
+    assert!(
+        t.contains("  conv2      np_weights          400      44800     1 %\n"),
+        "{t}"
+    );
+    assert!(
+        t.contains("  conv2      np_input            512      43008     1 %\n"),
+        "{t}"
+    );
+    assert!(
+        t.contains("  fc1        np_weights        13868      44800    31 %\n"),
+        "{t}"
+    );
+    // The HRC's layer has no NP memory row.
+    assert_eq!(budget_rows(t, "np_weights"), 3, "{t}");
     // A rejected layer is flagged.
     let r = neurochip(&[
         "map",
@@ -921,4 +949,55 @@ fn run_track_and_table_warn_when_a_frame_takes_longer_than_its_period() {
     for row in v["rows"].as_array().unwrap() {
         assert_eq!(row["realtime"]["frames"], 2, "{row}");
     }
+}
+
+/// Every accepted zoo placement stays within every NP memory it reports (`memory_budget`
+/// in `map --json`), in both Akida modes, and the text table lines up long layer names.
+#[test]
+fn akida_zoo_placements_fit_their_memory_budget() {
+    for model in [
+        "models/zoo/ds-cnn-kws.toml",
+        "models/zoo/vww-akidanet-0.25-96.toml",
+        "models/zoo/mobilenet-1.0-224.toml",
+    ] {
+        for mode in ["minimal", "all-nps"] {
+            let r = neurochip(&[
+                "map",
+                "--chip",
+                "akd1000",
+                "--model",
+                model,
+                "--akida-mode",
+                mode,
+                "--json",
+            ]);
+            assert_eq!(r.code, 0, "{model} {mode}: {}", r.stderr);
+            let v: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
+            let rows = v["memory_budget"].as_array().unwrap();
+            assert!(rows.iter().any(|b| b["memory"] == "np_weights"), "{model}");
+            assert!(rows.iter().any(|b| b["memory"] == "np_input"), "{model}");
+            for b in rows {
+                assert!(
+                    b["used"].as_u64().unwrap() <= b["limit"].as_u64().unwrap(),
+                    "{model} {mode}: {b}"
+                );
+            }
+        }
+    }
+    let r = neurochip(&[
+        "map",
+        "--chip",
+        "akd1000",
+        "--model",
+        "models/zoo/mobilenet-1.0-224.toml",
+    ]);
+    let header = r.stdout.lines().nth(1).unwrap();
+    let row = r
+        .stdout
+        .lines()
+        .find(|l| l.starts_with("  separable_12 "))
+        .unwrap();
+    // `neurons` ends in the same column in the header and in a long-named row.
+    let end = |l: &str, w: &str| l.find(w).map(|i| i + w.len());
+    assert_eq!(end(header, "neurons"), end(row, " 50176"), "{}", r.stdout);
 }
