@@ -1044,6 +1044,24 @@ fn take(a: &Akida, free: &mut [bool], role: NpType, n: usize) -> Option<Vec<usiz
     Some(ids)
 }
 
+/// [`take`] for `role`, with the vendor's fallback: a fully-connected layer whose weights fit
+/// an FNP3's SRAM goes onto a free FNP2 (weights in external memory) when no FNP3 is free.
+/// [vde] akida 2.19.3, virtual AKD1000, `Minimal`, `hw_only=True`: 19 to 22 small
+/// FullyConnected layers in a row take the 18 FNP3s and then 1 to 4 FNP2s (23 are refused,
+/// "Not enough hardware components of type FNP3"); after 57 and 58 one-NP convolutions
+/// (which take FNP3-capable slots before the FNP2 ones) 20 such layers take 17 and 16 FNP3s
+/// and 3 and 4 FNP2s; VWW's classifier in AllNps lands on an FNP2 once the CNPs hold every
+/// FNP3 slot. An FNP2 layer never moves onto an FNP3 (its weights do not fit there).
+fn take_role(a: &Akida, free: &mut [bool], role: NpType, n: usize) -> Option<(Vec<usize>, NpType)> {
+    if let Some(ids) = take(a, free, role, n) {
+        return Some((ids, role));
+    }
+    if role == NpType::Fnp3 {
+        return take(a, free, NpType::Fnp2, n).map(|ids| (ids, NpType::Fnp2));
+    }
+    None
+}
+
 /// Packs the groups in order onto free NPs. A group that no longer fits starts a new pass
 /// of the same sequence on a multi-pass chip ([vde] AKD1500: 100 one-NP convolutions map
 /// `hw_only` as one sequence of passes of 32, 32, 32 and 4 layers), a new sequence
@@ -1073,13 +1091,13 @@ fn allocate(a: &Akida, units: &[Unit], filter_cap: usize) -> Allocation {
             Unit::Fnp { on_chip: false, .. } => (NpType::Fnp2, 1),
             _ => continue,
         };
-        if let Some(ids) = take(a, &mut free, role, n) {
+        if let Some((ids, role)) = take_role(a, &mut free, role, n) {
             out.placed[gi] = Some((out.sequences, ids, role, pass));
             continue;
         }
         let mut fresh = vec![true; a.nps.len()];
-        match take(a, &mut fresh, role, n) {
-            Some(ids) => {
+        match take_role(a, &mut fresh, role, n) {
+            Some((ids, role)) => {
                 out.passes += 1;
                 if a.multi_pass {
                     pass += 1;

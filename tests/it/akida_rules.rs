@@ -390,3 +390,68 @@ fn every_inference_pays_the_pass_reloads() {
     let chip = chip::load("akd1000").unwrap();
     assert_eq!(pass_reload_ps(&chip, &map_chip("akd1000", &net)), 0);
 }
+
+/// InputData (4 bits, 64 x 1 x 1) -> `convs` 1x1 convolutions of 64 filters (one NP each)
+/// -> `fcs` fully-connected layers of 16 units (weights far inside an FNP3's SRAM).
+fn fc_tail(convs: usize, fcs: usize) -> Network {
+    let mut layers: Vec<_> = (0..convs)
+        .map(|i| {
+            layer(
+                &format!("c{i}"),
+                conv(64, 1, 1, Padding::Explicit([0, 0])),
+                act(4, 1.0),
+            )
+        })
+        .collect();
+    layers.extend((0..fcs).map(|i| layer(&format!("fc{i}"), linear(16), act(4, 1.0))));
+    let mut net = network("fc-tail", Shape::new(64, 1, 1), layers, 1, |_, r| {
+        r.random_range(-7..=7) as f32
+    });
+    net.input_spec = InputSpec {
+        bits: 4,
+        kind: InputKind::Data,
+    };
+    net
+}
+
+/// Per NP role, how many NPs the placement's fully-connected layers hold.
+fn fc_roles(p: &Placement) -> (usize, usize) {
+    let fc = p.layers.iter().filter(|l| l.name.starts_with("fc"));
+    let count = |role: &str| {
+        fc.clone()
+            .flat_map(|l| &l.np_types)
+            .filter(|t| *t == role)
+            .count()
+    };
+    (count("fnp3"), count("fnp2"))
+}
+
+#[test]
+fn a_small_fully_connected_layer_falls_back_to_an_fnp2_when_no_fnp3_is_free() {
+    // Vendor (akida 2.19.3, virtual AKD1000, Minimal, hw_only=True), layers in order:
+    // 17 and 18 such layers take FNP3s only; 19 and 22 take the 18 FNP3s and 1 and 4 FNP2s;
+    // after 55 / 56 / 57 / 58 one-NP convolutions, 20 of them take 18 / 18 / 17 / 16 FNP3s
+    // and 2 / 2 / 3 / 4 FNP2s (the convolutions take the 56 CNP-only slots, then FNP3
+    // slots, and leave the FNP2 slots to the last).
+    for (convs, fcs, want) in [
+        (0, 17, (17, 0)),
+        (0, 18, (18, 0)),
+        (0, 19, (18, 1)),
+        (0, 22, (18, 4)),
+        (55, 20, (18, 2)),
+        (56, 20, (18, 2)),
+        (57, 20, (17, 3)),
+        (58, 20, (16, 4)),
+    ] {
+        let p = map_on(&fc_tail(convs, fcs), AkidaMode::Minimal);
+        assert!(p.ok, "{convs} + {fcs}: {:?}", p.violations);
+        assert_eq!(p.resources.sequences, Some(1), "{convs} + {fcs}");
+        assert_eq!(fc_roles(&p), want, "{convs} + {fcs}");
+    }
+    // 23 need a 23rd FNP: the vendor refuses them with hw_only=True ("Not enough hardware
+    // components of type FNP3"); on the single-pass AKD1000 that is a second sequence, as
+    // for the CNPs.
+    let p = map_on(&fc_tail(0, 23), AkidaMode::Minimal);
+    assert_eq!(p.resources.sequences, Some(2));
+    assert_eq!(fc_roles(&p), (19, 4));
+}

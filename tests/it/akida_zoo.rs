@@ -29,11 +29,13 @@ fn nps(model: &str, mode: AkidaMode) -> (bool, usize, usize) {
 fn zoo_np_counts_match_the_published_ones() {
     // BrainChip docs (model zoo table, AKD1000): minimal 5 / 32 / 16 / 110 / 71, all-NPs
     // 65 / 68. The akida 2.19.3 virtual AKD1000 gives the same for these architectures
-    // (MobileNetV1 1.0 in two sequences, hw_only=False).
+    // (MobileNetV1 1.0 in two sequences, hw_only=False), and 75 for VWW all-NPs.
     for (model, minimal, seqs, all) in [
         ("ds-cnn-kws.toml", 5, 1, Some(65)),
         ("akidanet-0.5-224.toml", 32, 1, Some(68)),
-        ("vww-akidanet-0.25-96.toml", 16, 1, None),
+        // VWW all-NPs: not published; 75 on the virtual device (its classifier on an FNP2,
+        // the 74 CNPs holding every FNP3-capable slot).
+        ("vww-akidanet-0.25-96.toml", 16, 1, Some(75)),
         ("mobilenet-1.0-224.toml", 110, 2, None),
         ("yolov2-voc-akidanet-0.5-224.toml", 71, 1, None),
     ] {
