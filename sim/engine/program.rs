@@ -55,16 +55,29 @@ pub(crate) struct PLayer {
     pub geo: Geo,
     /// Output channels.
     pub f: usize,
+    /// Output channels per kernel tap in the weight tables (`wt`, `wspan`, [`Self::rf`]
+    /// offsets): `f`, or a group's channels where a grouped conv keeps only its own
+    /// ([`Self::gcompact`]).
+    pub wf: usize,
+    /// Grouped conv whose weight tables hold, per input channel, only the `wf` output
+    /// channels of its group (a depthwise filter touches its own channel only: a dense
+    /// `C x k x k x C` table would be C times larger, mostly zeros, and slow to build).
+    pub gcompact: bool,
+    /// Largest weight magnitude, where every span weight fits 16 bits
+    /// ([`Self::span_weights16`] is then filled on every arithmetic); `u32::MAX` otherwise.
+    pub wmax16: u32,
     /// Output positions per channel.
     pub p: usize,
-    /// Conv `[c][ky][kx][f]`, linear `[j][f]`.
+    /// Conv `[c][ky][kx][wf]`, linear `[j][f]`.
     pub wt: Vec<i32>,
     /// Conv: `wt` with each kernel row regrouped by `kx mod sw`, largest `kx` first, so that
     /// the taps one input event meets along an output row are contiguous, in output order
     /// (see [`Self::for_spans`]). Empty for linear layers, whose spans read `wt`.
     pub wspan: Vec<i32>,
     /// DynapCNN chip rule: `wt` and `wspan` as 16-bit words (the state's width), so that one
-    /// SSE vector holds eight neurons; empty for other arithmetics.
+    /// SSE vector holds eight neurons. Other arithmetics: the same where every weight fits
+    /// 16 bits (an event whose value times [`Self::wmax16`] fits too multiplies in 16 bits,
+    /// exactly, twice the lanes of 32-bit products), empty otherwise.
     pub wt16: Vec<i16>,
     /// See [`Self::wt16`].
     pub wspan16: Vec<i16>,
@@ -113,20 +126,25 @@ impl PLayer {
         let p = hw.out_shape.h * hw.out_shape.w;
         let n = f * p;
         let cin = hw.in_shape.c;
-        let (geo, wt) = match hw.synapses {
+        let (geo, wt, wf) = match hw.synapses {
             Synapses::Conv {
                 kernel: [kh, kw],
                 stride: [sh, sw],
                 pad: [ph, pw],
                 flip,
             } => {
-                let mut wt = vec![0i32; cin * kh * kw * f];
-                // Only the input channels of each output channel's group: the others hold
-                // zeros (a depthwise layer's C x C pairs would cost C times the work).
+                // Only the input channels of each output channel's group: dense tables hold
+                // zeros elsewhere (a depthwise layer's C x C pairs would cost C times the
+                // work); compact ones hold the group's channels only. The chip rule's rows
+                // read dense tables.
                 let groups = hw.groups.max(1);
                 let (cpg, fpg) = (cin / groups, (f / groups).max(1));
+                let compact = groups > 1 && arith != Arith::Dynapcnn;
+                let wf = if compact { fpg } else { f };
+                let mut wt = vec![0i32; cin * kh * kw * wf];
                 for o in 0..f {
                     let g = o / fpg;
+                    let col = if compact { o - g * fpg } else { o };
                     for c in g * cpg..((g + 1) * cpg).min(cin) {
                         for ky in 0..kh {
                             for kx in 0..kw {
@@ -135,7 +153,7 @@ impl PLayer {
                                 } else {
                                     (ky, kx)
                                 };
-                                wt[((c * kh + ky) * kw + kx) * f + o] =
+                                wt[((c * kh + ky) * kw + kx) * wf + col] =
                                     hw.conv_weight(o, c, sy, sx);
                             }
                         }
@@ -155,7 +173,7 @@ impl PLayer {
                     oh: hw.out_shape.h,
                     ow: hw.out_shape.w,
                 };
-                (geo, wt)
+                (geo, wt, wf)
             }
             Synapses::Linear { .. } => {
                 let nin = hw.in_shape.len();
@@ -166,7 +184,7 @@ impl PLayer {
                     }
                 }
                 let col = (0..nin).map(|i| hw.column_of(i) as u32).collect();
-                (Geo::Linear { col }, wt)
+                (Geo::Linear { col }, wt, f)
             }
         };
         if gl.cores.is_empty() {
@@ -232,15 +250,30 @@ impl PLayer {
             }
         }
         let full = slots.len() == 1 && slots[0].neurons() == n;
-        let wspan = span_weights(&geo, &wt, f);
+        let wspan = span_weights(&geo, &wt, wf);
         let (wt16, wspan16) = if arith == Arith::Dynapcnn {
             (narrow(hw, &wt)?, narrow(hw, &wspan)?)
+        } else if wt.iter().all(|&x| i16::try_from(x).is_ok()) {
+            // The span table of a conv (its `wt` twin is not read there), `wt` of a linear
+            // layer: what `span_weights16` hands out.
+            match geo {
+                Geo::Conv { .. } => (Vec::new(), narrow(hw, &wspan)?),
+                Geo::Linear { .. } => (narrow(hw, &wt)?, Vec::new()),
+            }
         } else {
             (Vec::new(), Vec::new())
+        };
+        let wmax16 = if wt16.is_empty() && wspan16.is_empty() {
+            u32::MAX
+        } else {
+            wt.iter().map(|x| x.unsigned_abs()).max().unwrap_or(0)
         };
         let mut pl = PLayer {
             geo,
             f,
+            wf,
+            gcompact: wf != f,
+            wmax16,
             p,
             wt,
             wspan,
@@ -310,11 +343,37 @@ impl PLayer {
         } else {
             pl.funi = vec![Some((0, f as u32))];
         }
-        for q in 0..n {
-            let s = pl.slot_of((q % f) * p + q / f) as u32;
-            match pl.runs.last_mut() {
-                Some(r) if r.1 == s => r.0 = q as u32 + 1,
-                _ => pl.runs.push((q as u32 + 1, s)),
+        // Slots of whole channels (every one uniform): a neuron's slot is its channel's,
+        // looked up once per channel instead of searched for per neuron.
+        let chan_slot: Option<Vec<u32>> = (pl.tiling.is_none()
+            && pl.funi.iter().all(Option::is_some))
+        .then(|| (0..f).map(|o| pl.slot_of(o * p) as u32).collect());
+        let extend = |runs: &mut Vec<(u32, u32)>, end: usize, s: u32| match runs.last_mut() {
+            Some(r) if r.1 == s => r.0 = end as u32,
+            _ => runs.push((end as u32, s)),
+        };
+        match chan_slot {
+            Some(cs) => {
+                // The channels' runs of one slot, `(end channel, slot)`, repeat at every
+                // position: merged a run at a time, not a neuron at a time.
+                let mut segs: Vec<(usize, u32)> = Vec::new();
+                for (o, &s) in cs.iter().enumerate() {
+                    match segs.last_mut() {
+                        Some(g) if g.1 == s => g.0 = o + 1,
+                        _ => segs.push((o + 1, s)),
+                    }
+                }
+                for pos in 0..p {
+                    for &(end, s) in &segs {
+                        extend(&mut pl.runs, pos * f + end, s);
+                    }
+                }
+            }
+            None => {
+                for q in 0..n {
+                    let s = pl.slot_of((q % f) * p + q / f) as u32;
+                    extend(&mut pl.runs, q + 1, s);
+                }
             }
         }
         Ok(pl)
@@ -420,7 +479,7 @@ impl PLayer {
                     let row = (r.c * kh + ky) * kw;
                     for ox in r.ox_lo..r.ox_hi {
                         let kx = r.u - ox * sw;
-                        visit(oy * ow + ox, (row + kx) * self.f);
+                        visit(oy * ow + ox, (row + kx) * self.wf);
                     }
                 }
             }
@@ -431,7 +490,7 @@ impl PLayer {
     /// Tabulates [`Self::rf`] for `nin` input positions.
     fn set_receptive_fields(&mut self, nin: usize) {
         if let Geo::Conv { sh, kw, .. } = self.geo {
-            self.rf_step = sh * kw * self.f;
+            self.rf_step = sh * kw * self.wf;
         }
         self.rf = receptive_fields(self, nin);
     }
@@ -451,7 +510,8 @@ impl PLayer {
         &self.post_tg[self.post_off[q] as usize..self.post_off[q + 1] as usize]
     }
 
-    /// [`Self::span_weights`] as 16-bit words (DynapCNN only).
+    /// [`Self::span_weights`] as 16-bit words (DynapCNN; other arithmetics where every
+    /// weight fits 16 bits, empty otherwise).
     #[inline]
     pub fn span_weights16(&self) -> &[i16] {
         match self.geo {
@@ -513,7 +573,7 @@ impl PLayer {
                 let n = r.ox_hi - r.ox_lo;
                 for oy in r.oy_lo..r.oy_hi {
                     let ky = r.t - oy * sh;
-                    visit(oy * ow + r.ox_lo, n, ((r.c * kh + ky) * kw + col) * self.f);
+                    visit(oy * ow + r.ox_lo, n, ((r.c * kh + ky) * kw + col) * self.wf);
                 }
             }
             Geo::Linear { col } => visit(0, 1, col[idx] as usize * self.f),
@@ -622,7 +682,7 @@ fn receptive_fields(pl: &PLayer, nin: usize) -> Vec<Rf> {
             r
         })
         .collect();
-    let step = (kh * kw * pl.f) as u32;
+    let step = (kh * kw * pl.wf) as u32;
     let mut rf = Vec::with_capacity(nin);
     for c in 0..nin.div_ceil(hw.max(1)) {
         let take = (nin - c * hw).min(hw);
@@ -721,6 +781,9 @@ mod tests {
         let mut pl = PLayer {
             geo,
             f,
+            wf: f,
+            gcompact: false,
+            wmax16: u32::MAX,
             p: oh * ow,
             wt,
             wspan,

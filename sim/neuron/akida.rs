@@ -41,8 +41,18 @@ impl Activation {
     pub fn apply(&self, p: i64) -> i64 {
         let q = if self.thr16.fract() == 0.0 {
             // Integer threshold: exact integer ceiling division.
+            // The clip decided without a division where it can be (most potentials sit
+            // below the threshold or above the top step); the ceiling of a positive
+            // quotient otherwise. `step_b >= 1` (see `new`).
             let num = 16 * p - self.thr16 as i64;
-            num.div_euclid(self.step_b) + i64::from(num.rem_euclid(self.step_b) != 0)
+            let top = self.max_out();
+            if num <= 0 {
+                return 0;
+            }
+            if num > (top - 1) * self.step_b {
+                return top;
+            }
+            (num + self.step_b - 1) / self.step_b
         } else {
             ((16.0 * p as f64 - self.thr16) / self.step_b as f64).ceil() as i64
         };

@@ -29,6 +29,27 @@ fn add_row(row: &mut [i32], w: &[i32], scale: impl Fn(i32) -> i32) {
 /// Neurons per block of [`add_row`]: two SSE vectors.
 const ADD_BLOCK: usize = 8;
 
+/// [`add_row`] over 16-bit weights, `row += scale(w)`: with `scale` a 16-bit product that
+/// cannot overflow (the caller checks), one `pmullw` per four products where 32-bit ones
+/// take five instructions without SSE4.1 (callgrind: 2.1 instructions a synaptic operation
+/// instead of 3.0; written as the 32-bit product of the sign-extended operands, LLVM
+/// emulates the 32-bit multiply again).
+#[inline]
+fn add_row16(row: &mut [i32], w: &[i16], scale: impl Fn(i16) -> i32) {
+    let mut rc = row.chunks_exact_mut(ADD_BLOCK16);
+    let mut wc = w.chunks_exact(ADD_BLOCK16);
+    for (a, x) in (&mut rc).zip(&mut wc) {
+        let sum: [i32; ADD_BLOCK16] = std::array::from_fn(|k| a[k].wrapping_add(scale(x[k])));
+        a.copy_from_slice(&sum);
+    }
+    for (a, &x) in rc.into_remainder().iter_mut().zip(wc.remainder()) {
+        *a = a.wrapping_add(scale(x));
+    }
+}
+
+/// Neurons per block of [`add_row16`]: two SSE vectors of 16-bit weights.
+const ADD_BLOCK16: usize = 16;
+
 impl Sim<'_> {
     /// Integrates a batch into the layer's accumulator (all modes but the chip rule).
     pub(super) fn serve_acc(&mut self, t: Ps, l: usize, s: usize, events: &[Msg]) {
@@ -80,8 +101,27 @@ impl Sim<'_> {
                 // Grouped conv: the event reaches channels g0..g1 of each position only.
                 let (g0, g1) = p.group_of(idx as usize);
                 let ws = p.span_weights();
+                // Compact tables hold the group's channels only, `wf` per position.
+                let (wf, c0) = if p.gcompact { (p.wf, 0) } else { (f, g0) };
                 // A slot of whole channels meets the same channels at every position.
                 let mine = uniform.map(|(f0, f1)| f1.min(g1).saturating_sub(f0.max(g0)));
+                if s != 0 {
+                    if let Some(k) = mine {
+                        // Counting only: the positions the event reaches times the group's
+                        // channels this slot holds (none, for most slots of a depthwise
+                        // layer), with no walk over the rows.
+                        let (_, n, _, rows, _, _) = p.spans(idx as usize);
+                        reach = n * rows * k;
+                        syn += reach as u64 * mult;
+                        hits += (reach > 0) as u64;
+                        if let Some(st) = &eng.step_terms {
+                            if reach > 0 {
+                                reads += st.words(reach as u64 * st.weight_bits) + 1;
+                            }
+                        }
+                        continue;
+                    }
+                }
                 p.for_spans(idx as usize, |pos, n, wb| {
                     match mine {
                         Some(k) => reach += n * k,
@@ -93,27 +133,57 @@ impl Sim<'_> {
                         }
                     }
                     if s == 0 {
-                        for i in 0..n {
-                            let q = (pos + i) * f;
-                            let row = &mut acc[q + g0..q + g1];
-                            let w = &ws[wb + i * f + g0..wb + i * f + g1];
-                            add_row(row, w, |x| x.wrapping_mul(val));
+                        if g1 - g0 == 1 {
+                            // Depthwise: one neuron per position.
+                            for i in 0..n {
+                                let q = (pos + i) * f + g0;
+                                acc[q] =
+                                    acc[q].wrapping_add(ws[wb + i * wf + c0].wrapping_mul(val));
+                            }
+                        } else {
+                            for i in 0..n {
+                                let q = (pos + i) * f;
+                                let row = &mut acc[q + g0..q + g1];
+                                let w0 = wb + i * wf + c0;
+                                let w = &ws[w0..w0 + (g1 - g0)];
+                                add_row(row, w, |x| x.wrapping_mul(val));
+                            }
                         }
                     }
                 });
             } else if s == leader {
-                let ws = p.span_weights();
-                p.for_spans(idx as usize, |pos, n, wb| {
-                    let len = n * f;
-                    let row = &mut acc[pos * f..pos * f + len];
-                    let w = &ws[wb..wb + len];
-                    if val == 1 {
-                        add_row(row, w, |x| x);
-                    } else {
-                        add_row(row, w, |x| x.wrapping_mul(val));
-                    }
-                    reach += p.reach(s, pos, n);
-                });
+                // 16-bit products where they are exact: |w| <= wmax16 and |val| * wmax16
+                // fits 16 bits, so `w * val` computed in 16 bits is the 32-bit product.
+                let small = p.wmax16 != u32::MAX
+                    && u64::from(val.unsigned_abs()) * u64::from(p.wmax16) <= i16::MAX as u64;
+                if small {
+                    let ws = p.span_weights16();
+                    let v = val as i16;
+                    p.for_spans(idx as usize, |pos, n, wb| {
+                        let len = n * f;
+                        let row = &mut acc[pos * f..pos * f + len];
+                        let w = &ws[wb..wb + len];
+                        if v == 1 {
+                            add_row16(row, w, i32::from);
+                        } else {
+                            add_row16(row, w, |x| i32::from(x.wrapping_mul(v)));
+                        }
+                        reach += p.reach(s, pos, n);
+                    });
+                } else {
+                    let ws = p.span_weights();
+                    p.for_spans(idx as usize, |pos, n, wb| {
+                        let len = n * f;
+                        let row = &mut acc[pos * f..pos * f + len];
+                        let w = &ws[wb..wb + len];
+                        if val == 1 {
+                            add_row(row, w, |x| x);
+                        } else {
+                            add_row(row, w, |x| x.wrapping_mul(val));
+                        }
+                        reach += p.reach(s, pos, n);
+                    });
+                }
             } else if let Some((f0, f1)) = uniform {
                 // Whole channels: the positions the event reaches times the slot's channels.
                 let (_, n, _, rows, _, _) = p.spans(idx as usize);
