@@ -895,7 +895,8 @@ impl Engine {
     /// Runs frame number `index` of a stream, starting from `from` (the state the previous
     /// frame left; `None`: rest, or random states with [`InitState::Random`]), and returns
     /// the state it leaves. The index places the frame in real time (`index x frame_us`:
-    /// where the slow-clock ticks fall) and seeds its random initial state.
+    /// where the slow-clock ticks fall) and seeds its random initial state. A stream of
+    /// per-step inferences, each several windows long, is placed by [`Engine::stream`].
     pub fn simulate_from(
         &self,
         frame: &Frame,
@@ -907,7 +908,9 @@ impl Engine {
     }
 
     /// [`Self::simulate_from`] for any stimulus, with per-step traces as
-    /// [`Self::simulate_traced`] records them.
+    /// [`Self::simulate_traced`] records them. `index` counts frame periods here: the
+    /// inference starts at real time `index x frame_us` (a per-step inference of N steps
+    /// covers N of them, so the next one of its stream starts N further on).
     pub fn simulate_stream(
         &self,
         stimulus: Stimulus<'_>,
@@ -916,24 +919,43 @@ impl Engine {
         index: u64,
         from: Option<&Carry>,
     ) -> Result<(FrameResult, Carry), EngineError> {
-        self.simulate_recorded(stimulus, traces, step_trace, index, from, false)
+        let origin = index * self.frame_period();
+        self.simulate_recorded(stimulus, traces, step_trace, index, origin, from, false)
     }
 
-    /// [`Self::simulate_stream`], recording every core's busy periods
-    /// ([`FrameResult::busy`]) when `busy` is set.
+    /// The real time one frame period (one window, one step of per-step input) stands for.
+    fn frame_period(&self) -> Ps {
+        (self.opts.frame_us * 1e6) as Ps
+    }
+
+    /// The real time `stimulus` stands for: one frame period for a frame repeated over its
+    /// steps, one per step for per-step input. The next inference of a stream starts that
+    /// much later.
+    pub fn span(&self, stimulus: Stimulus<'_>) -> Ps {
+        let windows = match stimulus {
+            Stimulus::Repeat(_) => 1,
+            Stimulus::Steps(fs) => fs.len() as u64,
+        };
+        self.frame_period() * windows
+    }
+
+    /// [`Self::simulate_stream`] for inference `index` (the seed of its random initial
+    /// state) starting at real time `origin` ps of the stream, recording every core's busy
+    /// periods ([`FrameResult::busy`]) when `busy` is set.
+    #[allow(clippy::too_many_arguments)]
     pub fn simulate_recorded(
         &self,
         stimulus: Stimulus<'_>,
         traces: bool,
         step_trace: &[bool],
         index: u64,
+        origin: Ps,
         from: Option<&Carry>,
         busy: bool,
     ) -> Result<(FrameResult, Carry), EngineError> {
         self.check_stimulus(stimulus)?;
-        let window = (self.opts.frame_us * 1e6) as Ps;
         let scratch = self.scratch.take();
-        let mut sim = sim::Sim::new(self, traces, step_trace, scratch).at(index * window);
+        let mut sim = sim::Sim::new(self, traces, step_trace, scratch).at(origin);
         if busy {
             sim = sim.record_busy();
         }

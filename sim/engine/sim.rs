@@ -549,9 +549,6 @@ impl<'a> Sim<'a> {
         self.windows = if per_step { steps as u64 } else { 1 };
         let mut now: Ps = 0;
         self.barriers = 0;
-        if !per_step {
-            self.queue_ticks(0, 0);
-        }
         for step in 0..steps {
             if let Stimulus::Steps(fs) = stimulus {
                 input = input_events(arith, self.eng.hw.input_max, &fs[step].data);
@@ -560,10 +557,9 @@ impl<'a> Sim<'a> {
             match self.eng.mode {
                 Mode::Stepped => self.begin_step(start),
                 Mode::Dataflow => self.begin_wave(step, steps),
-                // Queued before the step's input: a tick at the window's start is served
-                // before its events, as a frame's are.
-                Mode::Chip if per_step => self.queue_ticks(step as u64, start),
-                Mode::Chip => {}
+                // Queued before the step's input: a tick at the slice's start is served
+                // before its events.
+                Mode::Chip => self.queue_ticks(step, steps, start),
             }
             self.inject(start, &input);
             self.drain();

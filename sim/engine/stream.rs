@@ -2,7 +2,7 @@
 //! (issue 15): a long recording's frames are produced as the engine consumes them, and only
 //! the totals (plus whatever per-inference detail the caller keeps) stay in memory.
 
-use super::{Arith, Carry, Engine, EngineError, InitState, Stimulus};
+use super::{Arith, Carry, Engine, EngineError, InitState, Ps, Stimulus};
 use crate::io::StepTrace;
 use crate::report::{self, InferenceReport, ReportBuilder, ReportMeta, RunReport};
 
@@ -16,6 +16,10 @@ pub struct RunStream<'e> {
     builder: ReportBuilder<'e>,
     /// The state the last inference left, for runs that carry it from frame to frame.
     carry: Option<Carry>,
+    /// The stream's clock: the real time the next inference starts at, ps (the end of the
+    /// real time the ones before stand for: a per-step inference of N steps covers N
+    /// frame periods).
+    clock: Ps,
 }
 
 impl Engine {
@@ -37,6 +41,7 @@ impl Engine {
             step_trace: step_trace.to_vec(),
             builder: ReportBuilder::new(&meta),
             carry: None,
+            clock: 0,
         }
     }
 }
@@ -58,6 +63,16 @@ impl RunStream<'_> {
         let step_trace = &self.step_trace[..];
         // The busy timeline is the run's first inference's, recorded only when asked.
         let timeline = |i: usize| eng.opts.busy_timeline && first + i as u64 == 0;
+        // Each inference starts where the real time of the one before ends.
+        let origins: Vec<Ps> = inputs
+            .iter()
+            .scan(self.clock, |clock, &st| {
+                let at = *clock;
+                *clock += eng.span(st);
+                Some(at)
+            })
+            .collect();
+        let origin = |i: usize| origins[i];
         let results: Vec<super::FrameResult> = if eng.carries_state() {
             let mut out = Vec::with_capacity(inputs.len());
             for (i, &st) in inputs.iter().enumerate() {
@@ -66,6 +81,7 @@ impl RunStream<'_> {
                     false,
                     step_trace,
                     first + i as u64,
+                    origin(i),
                     self.carry.as_ref(),
                     timeline(i),
                 )?;
@@ -79,8 +95,16 @@ impl RunStream<'_> {
                 .enumerate()
                 .map(|(i, &st)| {
                     let index = first + i as u64;
-                    eng.simulate_recorded(st, false, step_trace, index, None, timeline(i))
-                        .map(|r| r.0)
+                    eng.simulate_recorded(
+                        st,
+                        false,
+                        step_trace,
+                        index,
+                        origin(i),
+                        None,
+                        timeline(i),
+                    )
+                    .map(|r| r.0)
                 })
                 .collect::<Result<_, _>>()?
         } else {
@@ -90,7 +114,7 @@ impl RunStream<'_> {
                 .map(|(i, &s)| {
                     if timeline(i) {
                         // From rest at the stream's start: what `simulate_traced` runs.
-                        eng.simulate_recorded(s, false, step_trace, 0, None, true)
+                        eng.simulate_recorded(s, false, step_trace, 0, 0, None, true)
                             .map(|r| r.0)
                     } else {
                         eng.simulate_traced(s, false, step_trace)
@@ -98,6 +122,9 @@ impl RunStream<'_> {
                 })
                 .collect::<Result<_, _>>()?
         };
+        if let Some(&last) = origins.last() {
+            self.clock = last + eng.span(inputs[inputs.len() - 1]);
+        }
         Ok(results
             .into_iter()
             .map(|r| {

@@ -1026,3 +1026,135 @@ fn realtime_counts_frames_processed_slower_than_their_period() {
     assert_eq!(v["realtime"]["late_frames"], 0);
     assert_eq!(v["realtime"]["frames"], 1);
 }
+
+/// Several per-step inferences pushed into one carried stream: each starts where the real
+/// time of the one before ends (a 4-step inference covers 4 ms), not at its index x 1 ms.
+/// One neuron (weight 127, bias 64, threshold 127), an 800 Hz slow clock (ticks at 1.25,
+/// 2.5, 3.75, 5 ms, ...). Inference A: 4 silent steps over [0, 4) ms; B: one step [1] over
+/// [4, 5) ms; C: one silent step over [5, 6) ms. By hand (a tick at a window's start before
+/// the step's event):
+/// A: ticks at 1.25 (step 1, +0.25 ms), 2.5 (step 2, +0.5), 3.75 (step 3, +0.75): 64,
+///    128 fires -> 1, 65; one spike.
+/// B: no tick in [4, 5); the event: 192 fires -> 65.
+/// C: the tick at 5 ms, the window's start: 129 fires -> 2.
+/// Placed at index x 1 ms (the bug) B would cover [1, 2) (the tick at 1.25 ms: two spikes)
+/// and C [2, 3) (the tick at 2.5 ms: none).
+#[test]
+fn per_step_inferences_of_a_stream_follow_each_other_in_real_time() {
+    use neurochip::engine::Stimulus;
+    let chip = chip::load("speck2f").unwrap();
+    let input = Shape::new(1, 1, 1);
+    let n = net(
+        input,
+        vec![lin("a", vec![], vec![vec![1.0]], Some(vec![0.5]))],
+    );
+    let opts = RunOptions {
+        carry_state: true,
+        leak: Leak::All,
+        slow_clock_hz: Some(800.0),
+        ..RunOptions::default()
+    };
+    let e = engine(&chip, &n, &opts);
+    assert_eq!(quantised(&e, 0), (vec![127], vec![64], 127, -127));
+    let a = vec![frame(input, vec![0]); 4];
+    let b = vec![frame(input, vec![1])];
+    let c = vec![frame(input, vec![0])];
+    let stimuli = [
+        Stimulus::Steps(&a),
+        Stimulus::Steps(&b),
+        Stimulus::Steps(&c),
+    ];
+    let all: Vec<bool> = vec![true];
+    let rep = e.run_traced(&stimuli, &all).unwrap();
+    assert_eq!(out_counts(&rep), vec![vec![1], vec![1], vec![1]]);
+    let v: Vec<Vec<i64>> = rep
+        .inferences
+        .iter()
+        .map(|i| i.layers[0].trace.as_ref().unwrap().v.clone())
+        .collect();
+    assert_eq!(v, vec![vec![0, 64, 1, 65], vec![65], vec![2]]);
+    assert_eq!(rep.state.as_ref().unwrap().leak_updates, 4);
+    // Timing (speck2f: event 373 ns + 1 ns a synop, spike 2 ns, leak 1 ns a neuron): A's
+    // step 0 is empty; step 1's tick at 250 us (1 ns); step 2's at 250.001 + 500 us (1 ns
+    // and its spike's 2 ns); step 3's at 750.004 + 750 us: 1500.005 us. B: the event and its
+    // spike, 376 ns. C: the tick and its spike, 3 ns.
+    let lat: Vec<f64> = rep.inferences.iter().map(|i| i.latency_us).collect();
+    let want = [1500.005, 0.376, 0.003];
+    for (l, w) in lat.iter().zip(want) {
+        assert!((l - w).abs() < 1e-9, "{lat:?}");
+    }
+    // The stream's clock lives in the stream: the same inferences pushed in two batches
+    // give the same report.
+    let mut s = e.stream(&all);
+    let mut infs = s.push(&stimuli[..1]).unwrap();
+    infs.extend(s.push(&stimuli[1..]).unwrap());
+    let two = s.finish(infs);
+    assert_eq!(
+        serde_json::to_value(&two).unwrap(),
+        serde_json::to_value(&rep).unwrap()
+    );
+    // Reset per frame (independent inferences from rest), the ticks still fall where the
+    // stream's clock puts them: A as above; B from rest: 127 fires -> 0; C from rest: the
+    // tick at 5 ms, 64. At index x 1 ms, B would take the 1.25 ms tick as well: 5 leak
+    // updates, not 4.
+    let once = RunOptions {
+        carry_state: false,
+        ..opts.clone()
+    };
+    let rep = engine(&chip, &n, &once).run_traced(&stimuli, &[]).unwrap();
+    assert_eq!(out_counts(&rep), vec![vec![1], vec![1], vec![0]]);
+    assert_eq!(rep.state.as_ref().unwrap().leak_updates, 4);
+}
+
+/// A frame repeated over `steps` N > 1 with the leak on: the N steps divide the frame's
+/// 1 ms in equal slices (as the sinabs rule's ticks do) and each step takes the ticks of
+/// its own slice, at their offsets from the step's start. One neuron (weight 127, bias -32,
+/// threshold 127, min_v -127), a 4 kHz clock (ticks at 0.25, 0.5, 0.75 ms in the frame),
+/// 4 steps of the frame [1]: slices of 250 us, the ticks at the start of steps 1, 2 and 3.
+/// By hand (the tick before the step's event):
+/// step 0: 127 fires -> 0; step 1: tick -32, event 95; step 2: tick 63, event 190 fires
+/// -> 63; step 3: tick 31, event 158 fires -> 31.
+/// Before the fix all three ticks were queued at 250, 500 and 750 us into step 0, which
+/// then lasted 750 us (states -96, 31, 31, 31 after the steps, and 751 us of latency).
+#[test]
+fn leak_ticks_of_a_repeated_frame_fall_in_their_steps_slices() {
+    let chip = chip::load("speck2f").unwrap();
+    let input = Shape::new(1, 1, 1);
+    let n = net(
+        input,
+        vec![lin("a", vec![], vec![vec![1.0]], Some(vec![-0.25]))],
+    );
+    let opts = RunOptions {
+        steps: 4,
+        carry_state: true,
+        leak: Leak::All,
+        slow_clock_hz: Some(4000.0),
+        ..RunOptions::default()
+    };
+    let e = engine(&chip, &n, &opts);
+    assert_eq!(quantised(&e, 0), (vec![127], vec![-32], 127, -127));
+    // The sinabs rule's count of ticks per step, the same slices.
+    assert_eq!(
+        neurochip::neuron::dynapcnn::slow_clock_ticks(0, 1_000_000_000, 250_000_000, 4),
+        vec![0, 1, 1, 1]
+    );
+    let f = frame(input, vec![1]);
+    let rep = e
+        .run_traced(&[neurochip::engine::Stimulus::Repeat(&f)], &[true])
+        .unwrap();
+    let tr = rep.inferences[0].layers[0].trace.as_ref().unwrap();
+    assert_eq!(tr.v, vec![0, 95, 63, 31]);
+    assert_eq!(tr.spikes, vec![1, 0, 1, 1]);
+    assert_eq!(rep.state.as_ref().unwrap().leak_updates, 3);
+    // Timing: step 0 the event and its spike (376 ns); step 1 the tick (1 ns) and the event
+    // (374 ns); steps 2 and 3 the tick, the event and its spike (377 ns each): 1.505 us.
+    let lat = rep.inferences[0].latency_us;
+    assert!((lat - 1.505).abs() < 1e-9, "{lat}");
+    // The second frame of the stream covers [1, 2) ms: ticks at 1 (step 0's start), 1.25,
+    // 1.5 and 1.75 ms, one a step. From 31: step 0: tick -1, event 126; step 1: tick 94,
+    // event 221 fires -> 94; step 2: tick 62, event 189 fires -> 62; step 3: 30, 157 fires
+    // -> 30.
+    let rep = e.run(&[f.clone(), f.clone()]).unwrap();
+    assert_eq!(out_counts(&rep), vec![vec![3], vec![3]]);
+    assert_eq!(rep.state.as_ref().unwrap().leak_updates, 7);
+}

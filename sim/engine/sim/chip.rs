@@ -56,22 +56,27 @@ fn chip_integrate(
 }
 
 impl Sim<'_> {
-    /// Queues the slow-clock ticks that fall into real-time window `window` of this
-    /// inference (chip rule, leaking layers), presented from simulated time `at`: the ticks
-    /// at real times `k x period`, `k >= 1`, in `[origin + window x W, origin + (window + 1)
-    /// x W)` (`W` the frame period), each at `at` plus its offset into the window. A frame
-    /// repeated over its steps is one window from time 0; per-step input (`Stimulus::Steps`)
-    /// has one window per step, from the step's start, so that its ticks fall over the whole
-    /// real time the steps stand for.
-    pub(super) fn queue_ticks(&mut self, window: u64, at: Ps) {
+    /// Queues the slow-clock ticks of step `step` of `steps` (chip rule, leaking layers),
+    /// presented from simulated time `at`. The inference stands for `windows` frame periods
+    /// of real time from its origin and its steps divide them in equal slices, as the sinabs
+    /// rule's ticks do ([`crate::neuron::dynapcnn::ticks_in_step`]): a frame repeated over N steps gives
+    /// each step an N-th of the frame, per-step input gives each step its own window. Step
+    /// `s` takes the ticks at real times `k x period`, `k >= 1`, in its slice
+    /// `[origin + s x span / N, origin + (s + 1) x span / N)`, each at `at` plus its offset
+    /// into the slice. So a tick late in the frame falls into the last steps, as it falls
+    /// late in the real time the steps stand for, instead of stretching step 0 to it.
+    pub(super) fn queue_ticks(&mut self, step: usize, steps: usize, at: Ps) {
         let rule = &self.eng.chip_rule;
         if self.eng.mode != Mode::Chip || rule.tick == 0 {
             return;
         }
-        let w = (self.eng.opts.frame_us * 1e6) as Ps;
-        let from = self.origin + window * w;
+        let span = (self.eng.opts.frame_us * 1e6) as Ps * self.windows;
+        // The slice bounds exactly as `ticks_in_step` takes them (the same ticks per step).
+        let n = steps.max(1) as u128;
+        let bound = |s: usize| self.origin + (s as u128 * span as u128 / n) as Ps;
+        let (from, to) = (bound(step), bound(step + 1));
         let mut k = from.div_ceil(rule.tick).max(1);
-        while k * rule.tick < from + w {
+        while k * rule.tick < to {
             let t = at + (k * rule.tick - from);
             for (l, w) in rule.leak_w.iter().enumerate() {
                 if !w.is_empty() {
