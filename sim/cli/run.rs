@@ -177,6 +177,14 @@ pub struct CompareArgs {
     /// Print JSON instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// DynapCNN / Speck row: `chip` (the chip's one-spike rule at the paper's 8 steps, the
+    /// default) or `sinabs` (sinabs's multi-spike rule at its 1 step).
+    #[arg(long, value_parser = ["chip", "sinabs"])]
+    pub dynapcnn_rule: Option<String>,
+    /// DynapCNN / Speck row: every frame an independent inference from rest (a host that
+    /// rewrites the states) instead of the chip's one stream through carried state.
+    #[arg(long)]
+    pub reset_per_frame: bool,
 }
 
 pub fn run_run(a: RunArgs) -> anyhow::Result<Outcome> {
@@ -402,6 +410,13 @@ pub struct CompareRow {
     pub ok: bool,
     /// Time steps per inference.
     pub steps: usize,
+    /// Neuron rule: `chip` (the chip's own arithmetic) or `sinabs` (DynapCNN's
+    /// training-time rule, `--dynapcnn-rule sinabs`).
+    pub rule: &'static str,
+    /// DynapCNN: `carried` (one stream through the same states, the chip's default) or
+    /// `reset` (every frame from rest, `--reset-per-frame`); `reset` for the other chips
+    /// (their layers start every inference at rest).
+    pub state: &'static str,
     /// Predicted inference time, ms (mean over inputs).
     pub inference_ms: Option<f64>,
     /// Predicted energy per inference, uJ.
@@ -426,13 +441,22 @@ pub fn run_compare(a: CompareArgs) -> anyhow::Result<Outcome> {
     let gt = default_gt(&a.input, &a.gt);
     let truth = gt.as_deref().map(load_truth).transpose()?;
     let mut rows = Vec::new();
+    let sinabs = a.dynapcnn_rule.as_deref() == Some("sinabs");
     for (chip_name, model_file) in DEFAULT_PAIRS {
         let chip = load_chip(chip_name)?;
         let net = load_model(Path::new(model_file))?;
         let inputs = load_inputs(&a.input, gt.as_deref(), a.frames, net.input)?;
-        // Each row at the paper's own step count (DynapCNN on the chip: 8).
+        let dynapcnn = matches!(chip.family, neurochip::chip::Family::Dynapcnn(_));
+        let rule = if sinabs && dynapcnn {
+            DynapRule::Sinabs
+        } else {
+            DynapRule::Chip
+        };
+        // Each row at the paper's own step count (DynapCNN on the chip: 8, sinabs's rule 1).
         let opts = SimOptions {
-            steps: Some(paper_steps(&chip, DynapRule::Chip)),
+            steps: Some(paper_steps(&chip, rule)),
+            rule,
+            reset_per_frame: a.reset_per_frame,
             ..SimOptions::default()
         };
         let o = simulate(&chip, &net, &inputs, truth.as_ref(), &opts)?;
@@ -453,6 +477,16 @@ pub fn run_compare(a: CompareArgs) -> anyhow::Result<Outcome> {
             silent_frames: o.detection.as_ref().map_or(0, |d| d.silent_frames),
             ok: o.placement.ok,
             steps: r.map(|r| r.steps).unwrap_or(0),
+            rule: if rule == DynapRule::Sinabs {
+                "sinabs"
+            } else {
+                "chip"
+            },
+            state: if dynapcnn && !a.reset_per_frame {
+                "carried"
+            } else {
+                "reset"
+            },
             inference_ms: ms,
             energy_uj: r.map(|r| r.energy_uj / n),
             power_mw: pw,
@@ -470,8 +504,10 @@ pub fn run_compare(a: CompareArgs) -> anyhow::Result<Outcome> {
         let f =
             |v: Option<f64>, d: usize| v.map(|x| format!("{x:.d$}")).unwrap_or_else(|| "-".into());
         println!(
-            "{:<9} {:>5} {:>10} {:>12} {:>12} {:>10} {:>12} {:>10} {:>8} {:>8}",
+            "{:<9} {:<6} {:<7} {:>5} {:>10} {:>12} {:>12} {:>10} {:>12} {:>10} {:>8} {:>8}",
             "chip",
+            "rule",
+            "state",
             "steps",
             "error [px]",
             "time [ms]",
@@ -484,8 +520,10 @@ pub fn run_compare(a: CompareArgs) -> anyhow::Result<Outcome> {
         );
         for r in &rows {
             println!(
-                "{:<9} {:>5} {:>10} {:>12} {:>12} {:>10} {:>12.2} {:>10.1} {:>8} {:>8}",
+                "{:<9} {:<6} {:<7} {:>5} {:>10} {:>12} {:>12} {:>10} {:>12.2} {:>10.1} {:>8} {:>8}",
                 r.chip,
+                r.rule,
+                r.state,
                 r.steps,
                 f(r.error_px, 2),
                 f(r.inference_ms, 4),
@@ -497,7 +535,7 @@ pub fn run_compare(a: CompareArgs) -> anyhow::Result<Outcome> {
                 f(r.power_ratio, 3)
             );
         }
-        println!("paper: Ziegler et al., Tables II-III (inference time on chip; power measured or from specs). Each row runs the paper's step count (speck2f chip rule 8, Akida 1, Loihi 2 20); on the asynchronous chip a step presents the frame's events once more.");
+        println!("paper: Ziegler et al., Tables II-III (inference time on chip; power measured or from specs). Each row runs the paper's step count (speck2f chip rule 8, sinabs rule 1, Akida 1, Loihi 2 20); on the asynchronous chip a step presents the frame's events once more. State: carried = one stream through the same neuron states (the chip), reset = every frame from rest.");
         println!("Each chip runs the detector neurochip trained for it ({}), not the paper's own weights: their activity, and so time and energy, may differ.", DEFAULT_PAIRS.iter().map(|p| p.1).collect::<Vec<_>>().join(", "));
     }
     Ok(if rows.iter().all(|r| r.ok) {

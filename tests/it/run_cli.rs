@@ -158,6 +158,52 @@ fn compare_shows_all_three_chips_with_paper_values() {
         assert!(file.ends_with("-trained.toml"), "{r}");
         assert!(r["error_px"].as_f64().is_some_and(|e| e.is_finite()), "{r}");
     }
+    // The rule and state treatment of each row: the chip's rule everywhere; DynapCNN
+    // carries its state by default, the others start every inference at rest.
+    let rs = |rows: &[serde_json::Value]| -> Vec<(String, String)> {
+        rows.iter()
+            .map(|r| {
+                (
+                    r["rule"].as_str().unwrap().into(),
+                    r["state"].as_str().unwrap().into(),
+                )
+            })
+            .collect()
+    };
+    let want = |a: &str, b: &str| {
+        vec![
+            (a.into(), b.into()),
+            ("chip".into(), "reset".into()),
+            ("chip".into(), "reset".into()),
+        ]
+    };
+    assert_eq!(rs(rows), want("chip", "carried"));
+    // --dynapcnn-rule sinabs --reset-per-frame changes the DynapCNN row alone (at sinabs's
+    // one step), and the row says so.
+    let v = json(&[
+        "compare",
+        "--frames",
+        "2",
+        "--json",
+        "--dynapcnn-rule",
+        "sinabs",
+        "--reset-per-frame",
+    ]);
+    let other = v.as_array().unwrap();
+    assert_eq!(rs(other), want("sinabs", "reset"));
+    let steps: Vec<u64> = other.iter().map(|r| r["steps"].as_u64().unwrap()).collect();
+    assert_eq!(steps, vec![1, 1, 20]);
+    assert_eq!(other[1], rows[1]);
+    assert_ne!(other[0]["inference_ms"], rows[0]["inference_ms"]);
+    let text = neurochip(&["compare", "--frames", "2", "--reset-per-frame"]);
+    assert_eq!(text.code, 0, "{}", text.stderr);
+    let speck = text
+        .stdout
+        .lines()
+        .find(|l| l.starts_with("speck2f"))
+        .unwrap();
+    let cols: Vec<&str> = speck.split_whitespace().collect();
+    assert_eq!(&cols[..4], &["speck2f", "chip", "reset", "8"], "{speck}");
 }
 
 #[test]
