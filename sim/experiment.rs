@@ -251,10 +251,25 @@ pub fn simulated_error_px(
     max_frames: usize,
     rule: DynapRule,
 ) -> anyhow::Result<ChipCheck> {
+    simulated_error_px_steps(chip, net, input, gt, max_frames, rule, None)
+}
+
+/// [`simulated_error_px`] at `steps` time steps per inference (None: [`default_steps`]);
+/// on DynapCNN a step is one presentation of the frame's events ([`paper_steps`]).
+pub fn simulated_error_px_steps(
+    chip: &ChipSpec,
+    net: &Network,
+    input: &Path,
+    gt: &Path,
+    max_frames: usize,
+    rule: DynapRule,
+    steps: Option<usize>,
+) -> anyhow::Result<ChipCheck> {
     let inputs = load_inputs(input, Some(gt), max_frames, net.input)?;
     let truth = load_truth(&resolve_path(gt))?;
     // Independent inferences, as the float network it is compared with sees the frames.
     let opts = SimOptions {
+        steps,
         rule,
         reset_per_frame: true,
         ..SimOptions::default()

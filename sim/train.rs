@@ -24,6 +24,7 @@ use serde::Serialize;
 use crate::model::{Network, Neuron, Op, PoolKind, Shape};
 
 pub mod akida;
+pub mod chip_rule;
 pub mod emit;
 pub mod loihi;
 
@@ -356,9 +357,21 @@ impl Trainer {
 
     /// Activations after each stage (input first) and the pre-activations of each stage.
     fn forward(&self, input: &[f32]) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
+        self.forward_fixed(input, &[])
+    }
+
+    /// [`Self::forward`] where stage `i`'s activation is `fixed[i]` when given (the chip
+    /// rule's spike rates, [`chip_rule`]) instead of its activation function's; the
+    /// pre-activations are still computed from the (fixed) activations before them, so the
+    /// backward pass runs its surrogate through what the chip computed.
+    pub(crate) fn forward_fixed(
+        &self,
+        input: &[f32],
+        fixed: &[Option<Vec<f32>>],
+    ) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
         let mut acts = vec![input.to_vec()];
         let mut pre = Vec::with_capacity(self.stages.len());
-        for st in &self.stages {
+        for (si, st) in self.stages.iter().enumerate() {
             let x = &acts[acts.len() - 1];
             let mut z = vec![0f32; st.output.len()];
             let w = &self.params[st.w.0..st.w.0 + st.w.1];
@@ -386,7 +399,10 @@ impl Trainer {
                     *zi += b[i / per];
                 }
             }
-            let a = z.iter().map(|&v| st.act.apply(v)).collect();
+            let a = match fixed.get(si) {
+                Some(Some(f)) => f.clone(),
+                _ => z.iter().map(|&v| st.act.apply(v)).collect(),
+            };
             pre.push(z);
             acts.push(a);
         }
@@ -407,11 +423,23 @@ impl Trainer {
     /// with respect to [`Self::params`] (surrogate gradients through the spikes).
     pub fn gradient(&self, s: &Sample, cfg: &TrainConfig) -> (f64, Vec<f32>) {
         let (acts, pre) = self.forward(&s.input);
+        self.backward(&acts, &pre, s, cfg)
+    }
+
+    /// The loss and gradient of [`Self::gradient`] from a forward pass's activations and
+    /// pre-activations.
+    pub(crate) fn backward(
+        &self,
+        acts: &[Vec<f32>],
+        pre: &[Vec<f32>],
+        s: &Sample,
+        cfg: &TrainConfig,
+    ) -> (f64, Vec<f32>) {
         let out = &acts[acts.len() - 1];
         let target = bumps(self.out.len(), s.target, cfg);
         let n = out.len() as f32;
         let mut loss = 0f64;
-        let mut g: Vec<f32> = out
+        let g: Vec<f32> = out
             .iter()
             .zip(&target)
             .map(|(&a, &t)| {
@@ -419,6 +447,13 @@ impl Trainer {
                 2.0 * (a - t) / n
             })
             .collect();
+        (loss / n as f64, self.backprop(acts, pre, g))
+    }
+
+    /// The gradient with respect to [`Self::params`] of a loss whose gradient with respect
+    /// to the output is `g`, from a forward pass's activations and pre-activations.
+    pub(crate) fn backprop(&self, acts: &[Vec<f32>], pre: &[Vec<f32>], g: Vec<f32>) -> Vec<f32> {
+        let mut g = g;
         let mut grad = vec![0f32; self.params.len()];
         for (i, st) in self.stages.iter().enumerate().rev() {
             let gz: Vec<f32> = g
@@ -477,7 +512,7 @@ impl Trainer {
             }
             g = dx;
         }
-        (loss / n as f64, grad)
+        grad
     }
 
     /// Trains on `train` for `cfg.epochs` epochs with Adam, reporting each epoch (and the

@@ -11,10 +11,12 @@ use super::run::{simulated_error_px, training_samples};
 use super::Outcome;
 use neurochip::chip::Family;
 use neurochip::engine::DynapRule;
+use neurochip::experiment::{paper_steps, simulated_error_px_steps};
 use neurochip::trace::cache;
 use neurochip::trace::synth::SynthConfig;
 use neurochip::trace::truth::gt_beside;
 use neurochip::train::akida::AkidaTrainer;
+use neurochip::train::chip_rule::{ChipEpochStat, ChipLoss, ChipRuleTrainer};
 use neurochip::train::loihi::LoihiTrainer;
 use neurochip::train::{self, EpochStat, TrainConfig, Trainer};
 
@@ -48,9 +50,28 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 20_000, value_parser = super::at_least_one)]
     pub frames: usize,
     /// Passes over the training set (default: 20 for DynapCNN, 4 for Akida, 3 for Loihi;
-    /// Akida and Loihi keep the epoch with the lowest validation error).
+    /// Akida and Loihi keep the epoch with the lowest validation error). DynapCNN: 0 skips
+    /// the sinabs-rule stage (the model's weights go straight to the chip-rule stage).
     #[arg(long)]
     pub epochs: Option<usize>,
+    /// DynapCNN: passes of the chip-rule stage after the sinabs-rule training, whose
+    /// forward pass is the chip's own rule (one spike per event, surplus kept) over
+    /// `--chip-rule-steps` presentations; the epoch with the lowest chip-rule validation
+    /// error is kept, the sinabs-trained network (epoch 0) included. Default 0: the stage
+    /// is off (the shipped weights' model file gives the command that made them).
+    #[arg(long, default_value_t = DEFAULT_CHIP_RULE_EPOCHS)]
+    pub chip_rule_epochs: usize,
+    /// DynapCNN: Adam learning rate of the chip-rule stage.
+    #[arg(long, default_value_t = DEFAULT_CHIP_RULE_LR)]
+    pub chip_rule_lr: f32,
+    /// DynapCNN: presentations of each frame in the chip-rule stage and its chip check
+    /// (default: the paper's 8).
+    #[arg(long, value_parser = super::at_least_one)]
+    pub chip_rule_steps: Option<usize>,
+    /// DynapCNN: loss of the chip-rule stage: `mse` (the sinabs stage's, against the target
+    /// bumps) or `softmax` (cross-entropy of each population's softmax over its rates).
+    #[arg(long, default_value = "softmax", value_parser = ["mse", "softmax"])]
+    pub chip_rule_loss: String,
     /// Train on every K-th training frame (consecutive 1 ms frames are nearly alike).
     /// Default: 1, on Loihi 4 (its training runs every frame for 20 steps).
     #[arg(long, value_parser = super::at_least_one)]
@@ -97,6 +118,24 @@ pub struct TrainArgs {
     /// `train_error_px`, `val_error_px`), for scripts that watch a long run.
     #[arg(long)]
     pub progress_json: bool,
+}
+
+/// Default passes of the DynapCNN chip-rule stage.
+const DEFAULT_CHIP_RULE_EPOCHS: usize = 0;
+/// Default learning rate of the chip-rule stage.
+const DEFAULT_CHIP_RULE_LR: f32 = 3e-5;
+
+/// The DynapCNN chip-rule stage in `train --json`.
+#[derive(Debug, Serialize)]
+struct ChipRuleStage {
+    /// Presentations of each frame (the chip rule's steps).
+    steps: usize,
+    /// Adam learning rate.
+    lr: f32,
+    /// Epoch 0 (the sinabs-trained start) first, then each trained epoch.
+    epochs: Vec<ChipEpochStat>,
+    /// The epoch whose weights were kept (0: the stage did not improve on its start).
+    best_epoch: usize,
 }
 
 /// What `train --json` prints.
@@ -149,6 +188,15 @@ struct TrainReport {
     fold_changed_frames: usize,
     /// Akida and Loihi: the model file written, null for DynapCNN.
     model_file: Option<String>,
+    /// DynapCNN: the chip-rule stage (null when skipped, and on other chips).
+    chip_rule_stage: Option<ChipRuleStage>,
+    /// DynapCNN: steps of the paper-protocol chip check below (the chip rule's 8).
+    chip_rule_paper_steps: Option<usize>,
+    /// DynapCNN: validation error on the simulated chip, chip rule, at
+    /// `chip_rule_paper_steps` presentations per frame, every frame from rest.
+    chip_rule_paper_steps_error_px: Option<f64>,
+    /// The same, frames without an answer.
+    chip_rule_paper_steps_silent_frames: usize,
 }
 
 /// What `train` prints when the chip rejects the model (before any training).
@@ -258,7 +306,21 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
             .build_global()
             .ok();
     }
-    anyhow::ensure!(a.epochs != Some(0), "--epochs must be at least 1");
+    let chip = load_chip(&a.chip)?;
+    let sinabs_chip = matches!(chip.family, Family::Dynapcnn(_));
+    anyhow::ensure!(
+        a.epochs != Some(0) || (sinabs_chip && a.chip_rule_epochs > 0),
+        "--epochs must be at least 1 (0 only on DynapCNN with --chip-rule-epochs)"
+    );
+    anyhow::ensure!(
+        a.chip_rule_epochs == 0 || sinabs_chip,
+        "--chip-rule-epochs: the chip-rule stage is DynapCNN's; {} is not a DynapCNN",
+        chip.name
+    );
+    anyhow::ensure!(
+        a.chip_rule_lr.is_finite() && a.chip_rule_lr > 0.0,
+        "--chip-rule-lr must be a positive number"
+    );
     anyhow::ensure!(a.batch >= 1, "--batch must be at least 1");
     anyhow::ensure!(
         a.lr.is_finite() && a.lr > 0.0,
@@ -278,7 +340,6 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
             );
         }
     }
-    let chip = load_chip(&a.chip)?;
     let (flav, default_model, default_epochs, default_every) = flavour(&chip);
     let every = a.every.unwrap_or(default_every);
     let model_out = (flav != Flavour::Sinabs).then(|| {
@@ -421,9 +482,70 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
             });
         }
     };
+    let chip_steps = a
+        .chip_rule_steps
+        .unwrap_or_else(|| paper_steps(&chip, DynapRule::Chip));
+    let mut chip_stage = None;
     let trained = if let Some(mut t) = sinabs {
-        let epochs = t.fit(&samples, &val, &cfg, progress)?;
+        let epochs = if cfg.epochs > 0 {
+            t.fit(&samples, &val, &cfg, progress)?
+        } else {
+            Vec::new()
+        };
         t.store(&mut net);
+        if a.chip_rule_epochs > 0 {
+            let mut c = ChipRuleTrainer::new(&net, &chip, chip_steps).with_context(|| {
+                format!(
+                    "cannot tune `{}` ({}) through the chip rule",
+                    net.name,
+                    resolve_model(&model_path).display()
+                )
+            })?;
+            c.set_loss(if a.chip_rule_loss == "softmax" {
+                ChipLoss::Softmax
+            } else {
+                ChipLoss::Mse
+            });
+            let ccfg = TrainConfig {
+                epochs: a.chip_rule_epochs,
+                lr: a.chip_rule_lr,
+                ..cfg.clone()
+            };
+            pb.set_length(cfg.epochs as u64 + ccfg.epochs as u64 + 1);
+            let chip_progress = |e: &ChipEpochStat| {
+                pb.inc(1);
+                let v = e
+                    .val_error_px
+                    .map(|v| format!("{v:.2} px"))
+                    .unwrap_or_else(|| "-".into());
+                pb.set_message(format!("chip rule, validation {v}"));
+                if progress_json {
+                    if let Ok(line) = serde_json::to_string(e) {
+                        eprintln!("{line}");
+                    }
+                }
+                if !json {
+                    let loss = e
+                        .loss
+                        .map(|l| format!("{l:9.5}"))
+                        .unwrap_or_else(|| "        -".into());
+                    pb.suspend(|| {
+                        println!(
+                            "  chip-rule epoch {:3}  loss {loss}  validation error {v} (chip rule, {chip_steps} steps, {} silent)",
+                            e.epoch, e.val_silent_frames
+                        )
+                    });
+                }
+            };
+            let (stats, best) = c.fit(&samples, &val, &ccfg, chip_progress)?;
+            c.store(&mut net);
+            chip_stage = Some(ChipRuleStage {
+                steps: chip_steps,
+                lr: ccfg.lr,
+                epochs: stats,
+                best_epoch: best,
+            });
+        }
         train::save_npz(&net, &a.output)?;
         Trained {
             epochs,
@@ -439,7 +561,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
         int.store(&mut net);
         train::save_npz(&net, &a.output)?;
         let model_file = model_out.clone().expect("Loihi writes a model file");
-        write_model(&net, &model_file, &a.output, &cfg, &a, flav)?;
+        write_model(&net, &model_file, &a.output, &cfg, &a, flav, every)?;
         net = load_model(&model_file)?;
         Trained {
             epochs,
@@ -455,7 +577,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
         folded.store(&mut net);
         train::save_npz(&net, &a.output)?;
         let model_file = model_out.clone().expect("Akida writes a model file");
-        write_model(&net, &model_file, &a.output, &cfg, &a, flav)?;
+        write_model(&net, &model_file, &a.output, &cfg, &a, flav, every)?;
         // The chip check reads the files back: what was written is what is measured.
         net = load_model(&model_file)?;
         Trained {
@@ -485,6 +607,18 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
             None,
             simulated_error_px(&chip, &net, &val_input, &val_gt, frames, DynapRule::Chip)?,
         ),
+    };
+    let paper_check = match flav {
+        Flavour::Sinabs => Some(simulated_error_px_steps(
+            &chip,
+            &net,
+            &val_input,
+            &val_gt,
+            frames,
+            DynapRule::Chip,
+            Some(chip_steps),
+        )?),
+        _ => None,
     };
     let best_epoch = (flav != Flavour::Sinabs)
         .then(|| {
@@ -534,6 +668,10 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
         folded_val_error_px: trained.folded_val_error_px,
         fold_changed_frames: trained.fold_changed_frames,
         model_file: trained.model_file.map(|p| p.display().to_string()),
+        chip_rule_stage: chip_stage,
+        chip_rule_paper_steps: paper_check.map(|_| chip_steps),
+        chip_rule_paper_steps_error_px: paper_check.and_then(|c| c.error_px),
+        chip_rule_paper_steps_silent_frames: paper_check.map_or(0, |c| c.silent_frames),
     };
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -561,6 +699,7 @@ fn write_model(
     cfg: &TrainConfig,
     a: &TrainArgs,
     flav: Flavour,
+    every: usize,
 ) -> anyhow::Result<()> {
     let same_dir = path.parent().map(|p| p.to_path_buf()).unwrap_or_default()
         == weights
@@ -594,12 +733,31 @@ fn write_model(
          per-channel act_step / threshold below; sim/train/akida.rs"
         }
     };
+    // The command with every setting that shapes the weights spelled out, defaults too, so
+    // that the header says how to make the file again.
+    let mut command = format!("neurochip train --chip {}", a.chip);
+    if let Some(m) = &a.model {
+        command += &format!(" --model {}", m.display());
+    }
+    if let Some(i) = &a.input {
+        command += &format!(" --input {}", i.display());
+    }
+    command += &format!(
+        " --every {every} --epochs {} --batch {} --lr {} --seed {} --shift-px {} -o {}",
+        cfg.epochs,
+        cfg.batch,
+        cfg.lr,
+        cfg.seed,
+        cfg.shift_px,
+        weights.display()
+    );
     let header = format!(
-        "{} trained by `neurochip train --chip {}` ({how}), on {input};\n\
-         {} epochs, batch {}, Adam {}, seed {}, shifts up to {} px; the epoch with the\n\
-         lowest validation error kept.\n\
+        "{} trained by `{command}`\n\
+         ({how}), on {input};\n\
+         one training frame in {every}, {} epochs, batch {}, Adam {}, seed {}, shifts up to {} px;\n\
+         the epoch with the lowest validation error kept.\n\
          Written by the trainer: edit the trainer, not this file.",
-        net.name, a.chip, cfg.epochs, cfg.batch, cfg.lr, cfg.seed, cfg.shift_px
+        net.name, cfg.epochs, cfg.batch, cfg.lr, cfg.seed, cfg.shift_px
     );
     let text = neurochip::train::emit::model_toml(net, &file, &header)
         .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
@@ -639,13 +797,27 @@ fn print_summary(
         );
     } else if let Some(s) = sinabs {
         println!(
-            "{val} detection error: float network {}, {} sinabs rule {}, chip rule {} (answering the ROI centre: {})",
+            "{val} detection error: float network {}, {} sinabs rule {}, chip rule {} (1 step), {} ({} steps) (answering the ROI centre: {})",
             px(r.val_error_px),
             r.chip,
             on_chip(s),
             on_chip(rule),
+            match r.chip_rule_paper_steps_silent_frames {
+                0 => px(r.chip_rule_paper_steps_error_px),
+                n => format!("{} ({n} silent frames)", px(r.chip_rule_paper_steps_error_px)),
+            },
+            r.chip_rule_paper_steps.unwrap_or(0),
             px(r.center_guess_error_px)
         );
+        if let Some(c) = &r.chip_rule_stage {
+            println!(
+                "chip-rule stage: epoch {} of {} kept ({} steps, Adam {})",
+                c.best_epoch,
+                c.epochs.len().saturating_sub(1),
+                c.steps,
+                c.lr
+            );
+        }
     } else if flav == Flavour::Loihi {
         println!(
             "{val} detection error: trainer {}, fixed-point network {} ({} frames answered otherwise), {} engine {} (answering the ROI centre: {})",

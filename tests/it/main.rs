@@ -27,5 +27,6 @@ mod trace;
 mod track;
 mod train;
 mod train_akida;
+mod train_chip_rule;
 mod train_loihi;
 mod ux;

@@ -293,6 +293,57 @@ fn train_cli_writes_weights_and_checks_them_on_the_chip() {
         assert_eq!(err.is_null(), silent == val, "{rule}: {j}");
     }
     assert!(out.exists());
+    assert!(j["chip_rule_stage"].is_null(), "off by default: {j}");
+    assert_eq!(j["chip_rule_paper_steps"], 8);
+    // The chip-rule stage after the sinabs one, and on its own from the model's weights.
+    for sinabs_epochs in ["1", "0"] {
+        let r = train(&[
+            "--epochs",
+            sinabs_epochs,
+            "--frames",
+            "150",
+            "--chip-rule-epochs",
+            "2",
+            "--chip-rule-loss",
+            "softmax",
+            "--json",
+        ]);
+        assert_eq!(r.code, 0, "{}", r.stderr);
+        let j: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
+        let st = &j["chip_rule_stage"];
+        assert_eq!(st["steps"], 8, "{j}");
+        let e = st["epochs"].as_array().unwrap();
+        assert_eq!(e.len(), 3, "epoch 0 and two: {j}");
+        assert!(
+            e[0]["loss"].is_null() && e[1]["loss"].as_f64().is_some(),
+            "{j}"
+        );
+        assert!(st["best_epoch"].as_u64().unwrap() <= 2, "{j}");
+        let silent = j["chip_rule_paper_steps_silent_frames"].as_u64().unwrap();
+        assert_eq!(
+            j["chip_rule_paper_steps_error_px"].is_null(),
+            silent == val,
+            "{j}"
+        );
+    }
+    // A chip-rule stage elsewhere than on DynapCNN, or a bad rate: refused before training.
+    for bad in [
+        vec![
+            "--epochs",
+            "0",
+            "--chip-rule-epochs",
+            "1",
+            "--chip",
+            "loihi2",
+        ],
+        vec!["--chip-rule-lr=nan"],
+    ] {
+        let mut args = bad.clone();
+        args.extend(["--frames", "50"]);
+        let r = train(&args);
+        assert_eq!(r.code, 2, "{bad:?}: {}{}", r.stdout, r.stderr);
+        assert!(r.stderr.contains("--"), "{}", r.stderr);
+    }
     // A chip that rejects the network: exit 1, said so, before any training.
     let r = train(&[
         "--epochs",
