@@ -1,4 +1,5 @@
-//! Training throughput: one epoch of the DynapCNN ball detector, one of the Akida
+//! Training throughput: one epoch of the DynapCNN ball detector, one of its chip-rule stage
+//! (the chip's rule over 8 presentations forward), one of the Akida
 //! detector's quantisation-aware training, over 512 sparse 64 x 64 frames (about 120 set
 //! pixels each, like a 1 ms ROI frame of the rally), and one of the Loihi 2 detector's
 //! backpropagation through its 20 steps over the first 128 of them; batch 32, with shifts.
@@ -6,6 +7,7 @@
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use neurochip::train::akida::AkidaTrainer;
+use neurochip::train::chip_rule::ChipRuleTrainer;
 use neurochip::train::loihi::LoihiTrainer;
 use neurochip::train::{Sample, TrainConfig, Trainer};
 use rand::{RngExt, SeedableRng};
@@ -63,6 +65,23 @@ fn train(c: &mut Criterion) {
     g.bench_function("epoch_512", |b| {
         b.iter(|| {
             let mut t = AkidaTrainer::new(&akida).unwrap();
+            t.fit(&data, &[], &cfg, |_| {}).unwrap()
+        })
+    });
+    g.finish();
+    // The chip-rule stage: the chip's rule over the paper's 8 presentations forward, from
+    // the shipped sinabs-trained weights (a network that fires as trained ones do).
+    let trained = neurochip::model::load(
+        &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/ball-dynapcnn-trained.toml"),
+    )
+    .unwrap();
+    let speck = neurochip::chip::load("speck2f").unwrap();
+    let mut g = c.benchmark_group("train_ball_dynapcnn_chip_rule");
+    g.throughput(Throughput::Elements(data.len() as u64));
+    g.sample_size(10);
+    g.bench_function("epoch_512", |b| {
+        b.iter(|| {
+            let mut t = ChipRuleTrainer::new(&trained, &speck, 8).unwrap();
             t.fit(&data, &[], &cfg, |_| {}).unwrap()
         })
     });
