@@ -254,6 +254,7 @@ impl PLayer {
         let (wt16, wspan16) = if arith == Arith::Dynapcnn {
             (narrow(hw, &wt)?, narrow(hw, &wspan)?)
         } else if wt.iter().all(|&x| i16::try_from(x).is_ok()) {
+            // (`narrow` cannot fail here.)
             // The span table of a conv (its `wt` twin is not read there), `wt` of a linear
             // layer: what `span_weights16` hands out.
             match geo {
@@ -715,17 +716,18 @@ fn span_residues(kw: usize, sw: usize) -> Vec<(usize, usize)> {
 ///
 /// [`Rule16::row`]: crate::neuron::dynapcnn::Rule16::row
 fn narrow(hw: &HwLayer, w: &[i32]) -> Result<Vec<i16>, EngineError> {
-    w.iter()
-        .chain(&[0; LANES])
-        .map(|&x| {
-            i16::try_from(x).map_err(|_| {
-                EngineError::Layout(format!(
-                    "hardware layer `{}`: weight {x} does not fit the 16-bit state",
-                    hw.name
-                ))
-            })
-        })
-        .collect()
+    // Checked first, then converted in a plain loop: collecting `Result`s one weight at a
+    // time cost a tenth of an AkidaNet engine's set-up (callgrind).
+    if let Some(x) = w.iter().find(|&&x| i16::try_from(x).is_err()) {
+        return Err(EngineError::Layout(format!(
+            "hardware layer `{}`: weight {x} does not fit the 16-bit state",
+            hw.name
+        )));
+    }
+    let mut out = Vec::with_capacity(w.len() + LANES);
+    out.extend(w.iter().map(|&x| x as i16));
+    out.extend([0; LANES]);
+    Ok(out)
 }
 
 /// Conv: `wt` regrouped for [`PLayer::for_spans`]; linear: empty.
