@@ -230,3 +230,42 @@ impl Sim<'_> {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The 16-bit path is the 32-bit one wherever the caller's bound admits it
+    /// (|val| * max|w| <= i16::MAX), at the bound itself included, over row lengths that
+    /// leave every remainder of a block.
+    #[test]
+    fn sixteen_bit_products_equal_thirty_two_bit_ones_within_the_bound() {
+        let mut seed = 0x2545_f491_u64;
+        let mut next = move || {
+            seed = seed.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
+            (seed >> 33) as i64
+        };
+        for wmax in [1i32, 7, 127, 181, 255, 32767] {
+            for len in [1usize, 15, 16, 17, 40] {
+                let w32: Vec<i32> = (0..len)
+                    .map(|k| match k % 3 {
+                        0 => wmax,
+                        1 => -wmax,
+                        _ => (next() % (2 * i64::from(wmax) + 1)) as i32 - wmax,
+                    })
+                    .collect();
+                let w16: Vec<i16> = w32.iter().map(|&x| x as i16).collect();
+                let top = i16::MAX as i32 / wmax;
+                for val in [1, -1, top, -top, (next() % i64::from(top)) as i32 + 1] {
+                    assert!(u64::from(val.unsigned_abs()) * wmax as u64 <= i16::MAX as u64);
+                    let start: Vec<i32> = (0..len).map(|_| next() as i32).collect();
+                    let (mut a, mut b) = (start.clone(), start);
+                    add_row(&mut a, &w32, |x| x.wrapping_mul(val));
+                    let v = val as i16;
+                    add_row16(&mut b, &w16, |x| i32::from(x.wrapping_mul(v)));
+                    assert_eq!(a, b, "wmax {wmax} len {len} val {val}");
+                }
+            }
+        }
+    }
+}
