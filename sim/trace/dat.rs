@@ -112,45 +112,47 @@ impl DatDecoder {
     /// nor wrapping), appends them all to `out` and returns true; otherwise returns false
     /// with the decoder and `out` untouched.
     ///
-    /// One pass converts every record straight into `out` and folds its checks into a
-    /// flag with no branch (so it compiles to vector instructions); a block that fails is
-    /// taken back out (`truncate`), which is rare, rather than read twice on every block.
+    /// One pass with no branch but the loop's: each record is read as one 64-bit word and
+    /// written in place into `out` (grown by the block first), and its checks are folded
+    /// into sign bits tested once, after the block: `inside` keeps bit 31 while every
+    /// `x - width`, `y - height` and `p - 2` is negative, `back` gets bit 63 once a time is
+    /// below the one before. A block that fails is cut back out (`truncate`), which is rare.
+    #[inline(never)]
     fn decode_fast(&mut self, block: &[u8], out: &mut Vec<Event>) -> bool {
         let (width, height) = (self.width, self.height);
-        let Some(first) = block.get(..4) else {
+        let n = block.len() / 8;
+        if n == 0 {
             return true;
-        };
+        }
         let before = out.len();
+        out.resize(before + n, Event::default());
         // No wrap in the block (checked below): every time is this epoch plus the 32-bit
         // timestamp.
         let epoch = self.loops << 32;
-        let mut prev = u32::from_le_bytes([first[0], first[1], first[2], first[3]]);
-        let ok_start = prev >= self.last_ts;
-        let mut bad = 0u32;
-        out.extend(block.chunks_exact(8).map(|c| {
-            let ts = u32::from_le_bytes([c[0], c[1], c[2], c[3]]);
-            let w = u32::from_le_bytes([c[4], c[5], c[6], c[7]]);
-            // Each time against the one before: the first against itself.
-            bad |= u32::from(
-                ((w & 0x3fff) >= width)
-                    | (((w >> 14) & 0x3fff) >= height)
-                    | (w >> 28 > 1)
-                    | (ts < prev),
-            );
+        let (mut inside, mut back) = (!0u32, 0u64);
+        let mut prev = u64::from(self.last_ts);
+        // Whole 8-byte arrays: each record is one 64-bit load.
+        let (records, _) = block.as_chunks::<8>();
+        for (e, &c) in out[before..].iter_mut().zip(records) {
+            let r = u64::from_le_bytes(c);
+            let (ts, w) = (r & 0xffff_ffff, (r >> 32) as u32);
+            let (x, y, p) = (w & 0x3fff, (w >> 14) & 0x3fff, w >> 28);
+            inside &= x.wrapping_sub(width) & y.wrapping_sub(height) & p.wrapping_sub(2);
+            back |= ts.wrapping_sub(prev);
             prev = ts;
-            Event {
-                t_us: epoch + u64::from(ts),
-                x: (w & 0x3fff) as u16,
-                y: ((w >> 14) & 0x3fff) as u16,
-                p: (w >> 28) as u8,
-            }
-        }));
-        if bad != 0 || !ok_start {
+            *e = Event {
+                t_us: epoch + ts,
+                x: x as u16,
+                y: y as u16,
+                p: p as u8,
+            };
+        }
+        if inside >> 31 == 0 || back >> 63 != 0 {
             out.truncate(before);
             return false;
         }
-        self.last_ts = prev;
-        self.last_t = epoch + u64::from(prev);
+        self.last_ts = prev as u32;
+        self.last_t = epoch + prev;
         true
     }
 
@@ -224,7 +226,12 @@ mod tests {
     /// Decodes `bytes` (type and size bytes, then records) as a [`super::super::Reader`]
     /// does, `chunk` bytes at most a call, with the fast loop or the exact one only.
     fn run(bytes: &[u8], lenient: bool, fast: bool, chunk: usize) -> Run {
-        let mut d = DatDecoder::new(G);
+        run_on(bytes, G, lenient, fast, chunk)
+    }
+
+    /// [`run`] on a sensor of geometry `g`.
+    fn run_on(bytes: &[u8], g: Geometry, lenient: bool, fast: bool, chunk: usize) -> Run {
+        let mut d = DatDecoder::new(g);
         if !fast {
             d.skip_fast = u32::MAX;
         }
@@ -301,6 +308,91 @@ mod tests {
                     prop_assert_eq!(fast.1, None);
                     prop_assert_eq!(fast.3 .1, 0, "{:?} blocks fast, exact", fast.3);
                 }
+            }
+        }
+    }
+
+    /// The real EVK4 `.dat` recording, whole and in slices with a few records broken in
+    /// each: the fast loop gives the exact loop's events, first error (offset and kind) and
+    /// lenient problem counts, and takes every block of the clean file.
+    #[test]
+    fn trace_dat_fast_loop_agrees_with_the_exact_one_on_the_evk4_recording() {
+        let p = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../shared/data/events/evk4_imx636_same_recording.dat"
+        );
+        let Ok(file) = std::fs::read(p) else {
+            println!("skipping: {p} is absent");
+            return;
+        };
+        let mut at = 0;
+        while file[at] == b'%' {
+            at += file[at..]
+                .iter()
+                .position(|&b| b == b'\n')
+                .expect("header line")
+                + 1;
+        }
+        // The type and size bytes, then the records as (timestamp, word).
+        let head = [file[at], file[at + 1]];
+        let records: Vec<(u32, u32)> = file[at + 2..]
+            .chunks_exact(8)
+            .map(|c| {
+                (
+                    u32::from_le_bytes([c[0], c[1], c[2], c[3]]),
+                    u32::from_le_bytes([c[4], c[5], c[6], c[7]]),
+                )
+            })
+            .collect();
+        let bytes = |r: &[(u32, u32)]| -> Vec<u8> {
+            let mut b = head.to_vec();
+            for &(t, w) in r {
+                b.extend(t.to_le_bytes());
+                b.extend(w.to_le_bytes());
+            }
+            b
+        };
+        let g = Geometry::EVK4;
+        let chunk = super::super::CHUNK;
+        let exact = run_on(&bytes(&records), g, false, false, chunk);
+        let fast = run_on(&bytes(&records), g, false, true, chunk);
+        assert_eq!(exact.1, None);
+        assert_eq!(exact.0.len(), records.len());
+        assert!(fast.0 == exact.0, "events differ on the whole recording");
+        assert_eq!(fast.2, exact.2);
+        assert_eq!(fast.3 .1, 0, "{:?} blocks fast, exact", fast.3);
+        let mut s = 0x2545_f491_4f6c_dd1du64;
+        let mut rand = move || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            s
+        };
+        for round in 0..60 {
+            let from = rand() as usize % records.len();
+            let mut r = records[from..(from + 6000).min(records.len())].to_vec();
+            for _ in 0..round % 4 {
+                let i = rand() as usize % r.len();
+                let v = rand() as u32;
+                let (t, w) = r[i];
+                r[i] = match rand() % 6 {
+                    // Time a little back, a wrap, a pixel off the sensor, a bad polarity,
+                    // anything.
+                    0 => (t.saturating_sub(1 + v % 3), w),
+                    1 => (t.wrapping_add(0x9000_0000), w),
+                    2 => (t, (w & !0x3fff) | (1280 + v % 8)),
+                    3 => (t, (w & 0x0fff_ffff) | ((2 + v % 14) << 28)),
+                    4 => (t, (w & !(0x3fff << 14)) | ((720 + v % 8) << 14)),
+                    _ => (v, rand() as u32),
+                };
+            }
+            let b = bytes(&r);
+            for lenient in [false, true] {
+                let exact = run_on(&b, g, lenient, false, chunk);
+                let fast = run_on(&b, g, lenient, true, chunk);
+                assert_eq!(fast.1, exact.1, "round {round}, lenient {lenient}");
+                assert_eq!(fast.2, exact.2, "round {round}");
+                assert!(fast.0 == exact.0, "events differ, round {round}");
             }
         }
     }

@@ -28,12 +28,42 @@ pub(crate) struct Evt2Decoder {
     skip_fast: u32,
     /// Consecutive blocks the fast loop gave up on (capped), setting `skip_fast`.
     fast_misses: u32,
-    /// The events of the block in the fast loop (every word writes one; only CD words
-    /// advance the count).
-    scratch: Box<[Event; BLOCK]>,
+    /// The block's words in the fast loop.
+    words: Box<[u32; BLOCK]>,
     /// Blocks the fast loop decoded, and the exact one.
     #[cfg(test)]
     blocks: (u64, u64),
+}
+
+/// What the fast loop's words other than CD events change: the time base (TIME_HIGH) and
+/// the count of words without events.
+struct Rare {
+    time_high: u32,
+    loops: u64,
+    base: u64,
+    other: u64,
+    /// A word the exact loop must see: a TIME_HIGH going back (an error or a wrap), an
+    /// undefined type.
+    odd: bool,
+}
+
+impl Rare {
+    /// A word other than a CD event in the fast loop. Out of line and cold, so that the
+    /// loop over the events keeps its registers.
+    #[cold]
+    #[inline(never)]
+    fn word(&mut self, w: u32) {
+        match w >> 28 {
+            0x8 => {
+                let h = w & 0x0fff_ffff;
+                self.odd |= h < self.time_high;
+                self.time_high = h;
+                self.base = (self.loops << 34) + (u64::from(h) << 6);
+            }
+            0xA | 0xE | 0xF => self.other += 1,
+            _ => self.odd = true,
+        }
+    }
 }
 
 impl Evt2Decoder {
@@ -47,10 +77,10 @@ impl Evt2Decoder {
             last_t: 0,
             skip_fast: 0,
             fast_misses: 0,
-            scratch: vec![Event::default(); BLOCK]
+            words: vec![0; BLOCK]
                 .into_boxed_slice()
                 .try_into()
-                .expect("BLOCK events"),
+                .expect("BLOCK words"),
             #[cfg(test)]
             blocks: (0, 0),
         }
@@ -114,73 +144,75 @@ impl Evt2Decoder {
     /// its events to `out` and returns the count of non-CD words, or returns `None`, with
     /// the decoder and `out` untouched, when the block needs [`Self::decode_exact`].
     ///
-    /// It has no branch that depends on the data: whether a word is an event, a TIME_HIGH
-    /// or something else varies without a pattern (a TIME_HIGH every 64 us), and a branch
-    /// on it mispredicts about once a TIME_HIGH. A first pass, with no state carried from
-    /// word to word (so it compiles to vector instructions), checks every word's type and
-    /// every event's pixel and counts the words without events. The second decodes every
-    /// word as an event and writes it to the scratch slot after the last event; only CD
-    /// words move that slot on, and only TIME_HIGHs the time base. A block with any word
-    /// the exact loop would treat differently (an error, a wrap of TIME_HIGH, an undefined
-    /// type) is given up.
+    /// One pass with no error branch: the checks on every event (pixel on the sensor, time
+    /// not going back) are folded into sign bits that are tested once, after the block.
+    /// Its one branch is "is this word an event", which nearly always goes the same way (a
+    /// TIME_HIGH comes every 64 us, a thousand events apart in a busy scene); the other
+    /// words go to [`Rare::word`], out of line, so that the loop over the events keeps its
+    /// registers. Events are written in place into `out`, grown by a block first (`len <
+    /// BLOCK`: the mask changes nothing but spares the bounds check), then cut to what the
+    /// block held. A block with any word the exact loop would treat differently (an
+    /// error, a wrap of TIME_HIGH, an undefined type) is given up.
+    #[inline(never)]
     fn decode_fast(&mut self, block: &[u8], out: &mut Vec<Event>) -> Option<u64> {
-        let (width, height, loops) = (self.width, self.height, self.loops);
-        let mut words = [0u32; BLOCK];
-        let n = block.len() / 4;
+        let (width, height) = (self.width, self.height);
+        let mut rare = Rare {
+            time_high: self.time_high,
+            loops: self.loops,
+            base: self.base(),
+            other: 0,
+            odd: false,
+        };
+        let n = (block.len() / 4).min(BLOCK);
+        let words = &mut *self.words;
         for (w, c) in words.iter_mut().zip(block.chunks_exact(4)) {
             *w = u32::from_le_bytes([c[0], c[1], c[2], c[3]]);
         }
-        let words = &words[..n];
-        let (mut bad, mut other) = (0u32, 0u32);
-        for &w in words {
-            let kind = w >> 28;
-            let cd = kind <= 1;
-            let oth = (kind == 0xA) | (kind >= 0xE);
-            let off = cd & ((((w >> 11) & 0x7ff) >= width) | ((w & 0x7ff) >= height));
-            // Bitwise, not short-circuit: no branches.
-            bad |= u32::from(!(cd | oth | (kind == 0x8)) | off);
-            other += u32::from(oth);
-        }
-        if bad != 0 {
+        let before = out.len();
+        out.resize(before + BLOCK, Event::default());
+        let Ok(events) = <&mut [Event; BLOCK]>::try_from(&mut out[before..]) else {
+            out.truncate(before);
             return None;
-        }
-        let mut time_high = self.time_high;
-        let mut base = self.base();
+        };
+        // Sign bits: `inside` keeps bit 31 while every pixel is on the sensor (`x - width`
+        // and `y - height` negative), `back` gets bit 63 once a time goes back (`t - last`
+        // negative: times stay far below 2^63).
+        let (mut inside, mut back) = (!0u32, 0u64);
         let mut last = self.last_t;
-        let mut back = false;
-        let mut len = 0usize;
-        let events = &mut *self.scratch;
-        for &w in words {
-            let kind = w >> 28;
-            let cd = kind <= 1;
-            let high = kind == 0x8;
-            let h = w & 0x0fff_ffff;
-            back |= high & (h < time_high);
-            time_high = if high { h } else { time_high };
-            base = if high {
-                (loops << 34) + (u64::from(h) << 6)
+        let mut base = rare.base;
+        let mut len = 0;
+        // The words copied out first (a vectorised copy): read straight from the bytes, they
+        // leave the loop a register short, and it spills.
+        for &w in &words[..n] {
+            if w < 0x2000_0000 {
+                // CD_OFF / CD_ON (type 0 or 1).
+                let (x, y) = ((w >> 11) & 0x7ff, w & 0x7ff);
+                let t = base + u64::from((w >> 22) & 63);
+                inside &= x.wrapping_sub(width) & y.wrapping_sub(height);
+                back |= t.wrapping_sub(last);
+                last = t;
+                events[len & (BLOCK - 1)] = Event {
+                    t_us: t,
+                    x: x as u16,
+                    y: y as u16,
+                    p: (w >> 28) as u8,
+                };
+                len += 1;
             } else {
-                base
-            };
-            let t = base + u64::from((w >> 22) & 63);
-            back |= cd & (t < last);
-            last = if cd { t } else { last };
-            // `len < BLOCK`: the mask changes nothing but spares the bounds check.
-            events[len & (BLOCK - 1)] = Event {
-                t_us: t,
-                x: ((w >> 11) & 0x7ff) as u16,
-                y: (w & 0x7ff) as u16,
-                p: kind as u8,
-            };
-            len += usize::from(cd);
+                rare.word(w);
+                base = rare.base;
+            }
         }
-        if back {
+        // `back` holds only while every time is below 2^63: far from any wrap count a real
+        // file reaches (`loops`), and else the exact loop decides.
+        if rare.odd || inside >> 31 == 0 || back >> 63 != 0 || self.loops >= 1 << 28 {
+            out.truncate(before);
             return None;
         }
-        out.extend_from_slice(&events[..len]);
-        self.time_high = time_high;
+        out.truncate(before + len);
+        self.time_high = rare.time_high;
         self.last_t = last;
-        Some(u64::from(other))
+        Some(rare.other)
     }
 
     /// The exact loop, word by word: decodes the whole words `data` (file offset
@@ -289,7 +321,12 @@ mod tests {
     /// Decodes `bytes` as a [`super::super::Reader`] does, `chunk` bytes at most a call
     /// (the undecoded tail goes into the next), with the fast loop or the exact one only.
     fn run(bytes: &[u8], lenient: bool, fast: bool, chunk: usize) -> Run {
-        let mut d = Evt2Decoder::new(G);
+        run_on(bytes, G, lenient, fast, chunk)
+    }
+
+    /// [`run`] on a sensor of geometry `g`.
+    fn run_on(bytes: &[u8], g: Geometry, lenient: bool, fast: bool, chunk: usize) -> Run {
+        let mut d = Evt2Decoder::new(g);
         if !fast {
             d.skip_fast = u32::MAX;
         }
@@ -381,6 +418,83 @@ mod tests {
                     prop_assert_eq!(fast.1, None);
                     prop_assert_eq!(fast.4 .1, 1, "{:?} blocks fast, exact", fast.4);
                 }
+            }
+        }
+    }
+
+    /// The real Gen3 recording, whole and in slices with a few words broken in each: the
+    /// fast loop gives the exact loop's events, first error (offset and kind), lenient
+    /// problem counts and `other` count, and takes nearly every block of the clean file.
+    #[test]
+    fn trace_evt2_fast_loop_agrees_with_the_exact_one_on_the_gen3_recording() {
+        let p = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../shared/data/events/gen3_640x480_evt2.raw"
+        );
+        let Ok(file) = std::fs::read(p) else {
+            println!("skipping: {p} is absent");
+            return;
+        };
+        let mut at = 0;
+        while file[at] == b'%' {
+            at += file[at..]
+                .iter()
+                .position(|&b| b == b'\n')
+                .expect("header line")
+                + 1;
+        }
+        let words: Vec<u32> = file[at..]
+            .chunks_exact(4)
+            .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        let g = Geometry {
+            width: 640,
+            height: 480,
+        };
+        let bytes = |w: &[u32]| -> Vec<u8> { w.iter().flat_map(|w| w.to_le_bytes()).collect() };
+        let chunk = super::super::CHUNK;
+        let exact = run_on(&bytes(&words), g, false, false, chunk);
+        let fast = run_on(&bytes(&words), g, false, true, chunk);
+        assert_eq!(exact.1, None);
+        assert!(exact.0.len() > 400_000, "{} events", exact.0.len());
+        assert!(fast.0 == exact.0, "events differ on the whole recording");
+        assert_eq!((fast.2, fast.3), (exact.2, exact.3));
+        let (f, e) = fast.4;
+        assert!(e * 100 <= f, "{f} blocks fast, {e} exact");
+        let mut s = 0x2545_f491_4f6c_dd1du64;
+        let mut rand = move || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            s
+        };
+        let highs: Vec<usize> = (0..words.len())
+            .filter(|&i| words[i] >> 28 == 0x8)
+            .collect();
+        for round in 0..60 {
+            let from = highs[rand() as usize % highs.len()];
+            let mut w = words[from..(from + 6000).min(words.len())].to_vec();
+            for _ in 0..round % 4 {
+                let i = 1 + rand() as usize % (w.len() - 1);
+                let v = rand() as u32;
+                w[i] = match rand() % 6 {
+                    // A TIME_HIGH a little back, a wrap, a CD event off the sensor or early
+                    // in its period, an undefined type, anything.
+                    0 => 0x8000_0000 | (w[i] & 0x0fff_ffff).saturating_sub(1 + v % 3),
+                    1 => 0x8000_0000 | (v & 0x0fff_ffff),
+                    2 => (v & 0x1000_0000) | ((640 + v % 8) << 11) | ((v >> 8) % 480),
+                    3 => w[i] & !(63 << 22),
+                    4 => 0x5000_0000 | (v & 0x0fff_ffff),
+                    _ => v,
+                };
+            }
+            let b = bytes(&w);
+            for lenient in [false, true] {
+                let exact = run_on(&b, g, lenient, false, chunk);
+                let fast = run_on(&b, g, lenient, true, chunk);
+                assert_eq!(fast.1, exact.1, "round {round}, lenient {lenient}");
+                assert_eq!((fast.2, fast.3), (exact.2, exact.3), "round {round}");
+                assert!(fast.0 == exact.0, "events differ, round {round}");
             }
         }
     }
