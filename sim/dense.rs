@@ -265,6 +265,10 @@ fn simulate(
                     for (i, &c) in cur.iter().enumerate() {
                         let a = std::mem::replace(&mut delay[li][i], c);
                         let (mut u, mut v) = (tr.current[i] as i32, tr.state[i] as i32);
+                        let p = match l.lif_bias.get(i) {
+                            Some(&bias) => loihi::LifParams { bias, ..p },
+                            None => p,
+                        };
                         let fired = loihi::lif_step(
                             &mut u,
                             &mut v,

@@ -71,6 +71,13 @@ pub fn load_model_dt(p: &Path, dt: Option<f64>) -> anyhow::Result<Network> {
     model::load_dt(&path, dt).with_context(|| format!("cannot load model `{}`", p.display()))
 }
 
+/// [`load_model_dt`] for `map` ([`model::load_resources`]): also the NIR LIF nodes whose
+/// decays are undetermined (their time constants need `--dt`).
+pub fn load_model_resources(p: &Path, dt: Option<f64>) -> anyhow::Result<(Network, Vec<String>)> {
+    let path = resolve_path(p);
+    model::load_resources(&path, dt).with_context(|| format!("cannot load model `{}`", p.display()))
+}
+
 /// The shipped trace the default job runs on, and its ground truth.
 pub const DEFAULT_TRACE: &str = "traces/rally.raw";
 /// Ground truth of [`DEFAULT_TRACE`].

@@ -20,7 +20,7 @@ pub mod nir;
 pub mod weights;
 
 pub use native::load_toml;
-pub use nir::{load_nir, load_nir_dt};
+pub use nir::{load_nir, load_nir_dt, load_nir_resources};
 
 /// Loads a model file, choosing the reader by extension: `.nir` (any case) is NIR
 /// ([`load_nir`]), anything else the native TOML format ([`load_toml`]).
@@ -52,6 +52,18 @@ pub fn load_dt(path: &Path, dt: Option<f64>) -> Result<Network, ModelError> {
         }))
     } else {
         load_toml(path)
+    }
+}
+
+/// [`load_dt`] for counting resources only (`neurochip map`): a NIR file's LIF nodes whose
+/// time constants do not convert at `dt` (seconds without `--dt`) still load, with their
+/// decays undetermined, and are named in the list ([`load_nir_resources`]); a native model
+/// loads as [`load_dt`] loads it, with an empty list.
+pub fn load_resources(path: &Path, dt: Option<f64>) -> Result<(Network, Vec<String>), ModelError> {
+    if is_nir(path) {
+        load_nir_resources(path, dt)
+    } else {
+        load_dt(path, dt).map(|n| (n, Vec::new()))
     }
 }
 

@@ -142,6 +142,10 @@ pub struct HwLayer {
     /// Akida: one activation per output channel, where `act_step` / `threshold` are given
     /// per channel (empty: [`Self::neuron`]'s applies to every channel).
     pub acts: Vec<akida::Activation>,
+    /// Loihi: the effective bias `bias_mant << bias_exp` of each neuron (C order over
+    /// [`Self::out_shape`]) where `bias_mant` is given per channel or neuron and varies
+    /// (empty: [`Self::neuron`]'s bias applies to every neuron).
+    pub lif_bias: Vec<i64>,
     /// Neuron.
     pub neuron: HwNeuron,
     /// DynapCNN quantisation scale (1 elsewhere).
@@ -336,6 +340,9 @@ impl HwNet {
             let mut pool = None;
             let mut post_shape = out_shape;
             let mut neuron = &wl.neuron;
+            // The per-neuron parameters go with the neuron (a NIR LIF node that is not fused
+            // into its conv or linear layer is a member layer of its own).
+            let mut neuron_channel = &wl.channel;
             for &m in &members[1..] {
                 let l = &net.layers[m];
                 if !matches!(l.neuron, Neuron::None) {
@@ -343,6 +350,7 @@ impl HwNet {
                         return Err(unsupported(&l.name, "two neurons in one hardware layer"));
                     }
                     neuron = &l.neuron;
+                    neuron_channel = &l.channel;
                 }
                 if matches!(l.op, Op::GlobalAvgPool) {
                     if pool.is_some() {
@@ -402,23 +410,21 @@ impl HwNet {
             let fbias = wl.bias.as_deref();
             let mut scale = 1.0f32;
             let round_all = |v: &[f32]| -> Result<Vec<i32>, NeuronError> {
-                v.iter()
-                    .map(|&x| {
-                        let r = round_even(x);
-                        // Chips hold at most 9-bit weights; 2^15 keeps int32 sums safe.
-                        if r.abs() < (1 << 15) as f32 {
-                            Ok(r as i32)
-                        } else {
-                            Err(unsupported(
-                                &name,
-                                format!("value {x} is not a chip integer"),
-                            ))
-                        }
-                    })
-                    .collect()
+                // Chips hold at most 9-bit weights; 2^15 keeps int32 sums safe. Checked in
+                // a pass of its own, then converted: a collect into a `Result` per weight
+                // was most of an engine's set-up for a large dense layer (`run`, issue 15).
+                let fits = |x: f32| round_even(x).abs() < (1 << 15) as f32;
+                if let Some(&x) = v.iter().find(|&&x| !fits(x)) {
+                    return Err(unsupported(
+                        &name,
+                        format!("value {x} is not a chip integer"),
+                    ));
+                }
+                Ok(v.iter().map(|&x| round_even(x) as i32).collect())
             };
             let mut acts = Vec::new();
-            if !wl.channel.is_empty() && arith == Arith::Dynapcnn {
+            let mut lif_bias: Vec<i64> = Vec::new();
+            if (!wl.channel.is_empty() || !neuron_channel.is_empty()) && arith == Arith::Dynapcnn {
                 return Err(unsupported(
                     &name,
                     "per-channel neuron parameters are Akida's and Loihi's",
@@ -499,11 +505,35 @@ impl HwNet {
                         .map(|q| q.weight_bits)
                         .unwrap_or(chip.quantization.weight_bits);
                     let exp = wl.quant.map(|q| q.weight_exp).unwrap_or(0);
-                    if wl.channel.bias_mant.is_some() {
-                        return Err(unsupported(
-                            &name,
-                            "per-neuron `bias_mant` is read but not yet run by the engine",
-                        ));
+                    // `bias_mant` per channel or per neuron: each neuron's `bias_mant <<
+                    // bias_exp`, checked as Lava checks the layer's one bias.
+                    if let Some(bs) = &neuron_channel.bias_mant {
+                        let (c, np) = (out_shape.c, out_shape.h * out_shape.w);
+                        let per_channel = bs.len() == c;
+                        if !per_channel && bs.len() != out_shape.len() {
+                            return Err(unsupported(
+                                &name,
+                                format!(
+                                    "`bias_mant` has {} values; the layer has {c} output \
+                                     channels and {} neurons",
+                                    bs.len(),
+                                    out_shape.len()
+                                ),
+                            ));
+                        }
+                        lif_bias = (0..out_shape.len())
+                            .map(|i| {
+                                let b = bs[if per_channel { i / np } else { i }];
+                                loihi::LifParams::new(du, dv, vth, b, bias_exp, 0)
+                                    .map(|p| p.bias)
+                                    .map_err(|r| unsupported(&name, r))
+                            })
+                            .collect::<Result<_, _>>()?;
+                        if lif_bias.iter().all(|&b| b == lif_bias[0]) {
+                            // One value after all (the first, which the model's
+                            // `bias_mant` holds): the layer's own bias below.
+                            lif_bias.clear();
+                        }
                     }
                     let mut w = if wl.drawn {
                         drawn_integers(&wt.data, wl.synapse_count() / f, bits, true)
@@ -516,7 +546,7 @@ impl HwNet {
                     (w, vec![0; f], HwNeuron::Lif(p))
                 }
                 Arith::Akida => {
-                    if wl.channel.bias_mant.is_some() {
+                    if neuron_channel.bias_mant.is_some() {
                         return Err(unsupported(&name, "`bias_mant` is a Loihi parameter"));
                     }
                     let n = match *neuron {
@@ -598,6 +628,7 @@ impl HwNet {
                 bias,
                 groups: groups_n,
                 acts,
+                lif_bias,
                 neuron: hw_neuron,
                 scale,
             });

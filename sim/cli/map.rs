@@ -5,8 +5,8 @@ use std::path::PathBuf;
 use super::Outcome;
 use neurochip::chip::{self, Family};
 pub use neurochip::experiment::{
-    chip_summary, load_chip, load_model, load_model_dt, resolve_path as resolve_model,
-    DEFAULT_PAIRS,
+    chip_summary, load_chip, load_model, load_model_dt, load_model_resources,
+    resolve_path as resolve_model, DEFAULT_PAIRS,
 };
 use neurochip::map::{self, AkidaMode, InputSource, MapOptions, Placement};
 
@@ -74,18 +74,28 @@ pub fn run_map(a: MapArgs) -> anyhow::Result<Outcome> {
     };
     let mut placements = Vec::new();
     let mut chips = Vec::new();
+    // Per model, its NIR LIF nodes whose decays are undetermined: `map` only counts
+    // resources, which do not depend on them, so a file with time constants in seconds
+    // maps without --dt (issue 10).
+    let mut undetermined = Vec::new();
     for (c, m) in &pairs {
         let chip = load_chip(c)?;
-        let net = load_model_dt(m, a.dt)?;
+        let (net, und) = load_model_resources(m, a.dt)?;
         placements.push(map::map(&chip, &net, &opts));
         chips.push(chip);
+        undetermined.push(und);
     }
     if a.json {
         // `dt_s`: the NIR time step the model was read with (null: time constants in steps).
+        // `lif_decays_undetermined` (only where some are): the LIF nodes whose time
+        // constants did not convert at that step, mapped without their decays.
         let mut values = Vec::with_capacity(placements.len());
-        for p in &placements {
+        for (p, und) in placements.iter().zip(&undetermined) {
             let mut v = serde_json::to_value(p)?;
             v["dt_s"] = serde_json::json!(a.dt);
+            if !und.is_empty() {
+                v["lif_decays_undetermined"] = serde_json::json!(und);
+            }
             values.push(v);
         }
         let text = if values.len() == 1 {
@@ -95,8 +105,16 @@ pub fn run_map(a: MapArgs) -> anyhow::Result<Outcome> {
         };
         println!("{text}");
     } else {
-        for (chip, p) in chips.iter().zip(&placements) {
+        for ((chip, p), und) in chips.iter().zip(&placements).zip(&undetermined) {
             print!("{}", table(p));
+            if !und.is_empty() {
+                println!(
+                    "  note: the LIF decays of {} are undetermined (NIR time constants are \
+                     seconds; `run` needs --dt SECONDS to convert them); the resources above \
+                     do not depend on them",
+                    und.join(", ")
+                );
+            }
             print!("{}", budget_text(&map::advice::budget(chip, p)));
         }
     }

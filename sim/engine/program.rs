@@ -91,6 +91,8 @@ pub(crate) struct PLayer {
     pub runs: Vec<(u32, u32)>,
     /// DynapCNN: the chip rule of the layer's neurons, worked out once.
     pub rule: Option<Rule16>,
+    /// Loihi: [`HwLayer::lif_bias`] channel-last, as the state (empty: uniform bias).
+    pub lif_bias: Vec<i64>,
     /// DynapCNN: the post-pool C-order targets of channel-last neuron `q = pos * f + o` are
     /// `post_tg[post_off[q]..post_off[q + 1]]`: tabulated, so that a spike costs no
     /// division. Empty for other arithmetics.
@@ -250,6 +252,9 @@ impl PLayer {
                 HwNeuron::If(params) => Some(Rule16::new(&params)),
                 _ => None,
             },
+            lif_bias: (0..hw.lif_bias.len())
+                .map(|q| hw.lif_bias[(q % f) * p + q / f])
+                .collect(),
             post_off: Vec::new(),
             post_tg: Vec::new(),
             slots,
@@ -727,6 +732,7 @@ mod tests {
             wt16: Vec::new(),
             wspan16: Vec::new(),
             rule: None,
+            lif_bias: Vec::new(),
             post_off: Vec::new(),
             post_tg: Vec::new(),
             slots: Vec::new(),

@@ -859,7 +859,16 @@ impl<'a> Sim<'a> {
                 dataflow::if_pass(hw, p, params, ticks, st, &mut out, &mut slot_spikes)
             }
             HwNeuron::Lif(params) => {
-                stepped::lif_pass(p, params, st, &mut out, &mut slot_spikes, &mut slot_active)
+                let b = &p.lif_bias;
+                stepped::lif_pass(
+                    p,
+                    params,
+                    b,
+                    st,
+                    &mut out,
+                    &mut slot_spikes,
+                    &mut slot_active,
+                )
             }
             HwNeuron::Akida(_) | HwNeuron::None => {
                 dataflow::akida_pass(hw, p, st, &mut out, &mut slot_spikes)

@@ -152,6 +152,34 @@ pub fn load_nir_dt(path: &Path, dt: Option<f64>) -> Result<Network, ModelError> 
     }
 }
 
+/// [`load_nir_dt`] for counting resources only (`neurochip map`): where a LIF / CubaLIF
+/// node's time constants cannot be converted into Loihi decays (seconds read without a
+/// time step, or a decay that does not fit Loihi's 12 bits at the given one) the node is
+/// still loaded, as a LIF whose decays, threshold and bias are undetermined, and named in
+/// the returned list. The mapper's resources depend on the neuron model only (LIF or IF
+/// state words), not on those values; the returned network must not be simulated when
+/// the list is non-empty. Everything else (shapes, `v_reset`, time constants that are not
+/// positive) is checked as [`load_nir_dt`] checks it.
+pub fn load_nir_resources(
+    path: &Path,
+    dt: Option<f64>,
+) -> Result<(Network, Vec<String>), ModelError> {
+    if let Some(dt) = dt {
+        check_dt(dt).map_err(|r| nerr(path, format!("--dt: {r}")))?;
+    }
+    let bytes = std::fs::read(path).map_err(|e| nerr(path, format!("cannot read file: {e}")))?;
+    let mut undetermined = Vec::new();
+    match catch_unwind(AssertUnwindSafe(|| {
+        import_with(path, bytes, dt, Some(&mut undetermined))
+    })) {
+        Ok(result) => result.map(|net| (net, undetermined)),
+        Err(_) => Err(nerr(
+            path,
+            "the HDF5 reader failed on malformed data (is the file truncated or corrupt?)",
+        )),
+    }
+}
+
 /// One dataset's contents.
 #[derive(Debug, Clone, PartialEq)]
 enum Data {
@@ -880,6 +908,47 @@ fn lif_node(n: &RawNode, dt: Option<f64>) -> Result<(Neuron, ChannelParams, Vec<
     ))
 }
 
+/// A `LIF` / `CubaLIF` node whose time constants did not convert, for resource counting
+/// ([`load_nir_resources`]): its arrays, `v_reset` and time constants (finite and
+/// positive, in whatever unit) checked as [`lif_node`] checks them, its Loihi values left
+/// undetermined (zeros: never simulated).
+fn lif_resources(n: &RawNode) -> Result<Kind, String> {
+    let cuba = n.kind == "CubaLIF";
+    let tau_field = if cuba { "tau_mem" } else { "tau" };
+    let mut spec = vec![
+        ("v_threshold", None),
+        (tau_field, None),
+        ("r", None),
+        ("v_leak", Some(0.0)),
+        ("v_reset", Some(0.0)),
+    ];
+    if cuba {
+        spec.extend([("tau_syn", None), ("w_in", Some(1.0))]);
+    }
+    let (_, param_shape, a) = n.neuron_arrays(&spec)?;
+    check_reset(&a[4])?;
+    let taus = [Some(&a[1]), cuba.then(|| &a[5])];
+    for t in taus.into_iter().flatten() {
+        if let Some(&x) = t.values.iter().find(|&&x| !(x.is_finite() && x > 0.0)) {
+            return Err(format!(
+                "`{}` = {x}: a time constant must be a positive number",
+                t.field
+            ));
+        }
+    }
+    Ok(Kind::Neuron {
+        neuron: Neuron::Lif {
+            du: 0,
+            dv: 0,
+            vth: 0,
+            bias_mant: 0,
+            bias_exp: 0,
+        },
+        channel: ChannelParams::default(),
+        param_shape,
+    })
+}
+
 /// Why no topological order exists.
 #[derive(Debug, Clone, PartialEq, Eq)]
 enum OrderError {
@@ -999,6 +1068,17 @@ enum Check {
 }
 
 fn import(path: &Path, bytes: Vec<u8>, dt: Option<f64>) -> Result<Network, ModelError> {
+    import_with(path, bytes, dt, None)
+}
+
+/// [`import`]; with `undetermined`, LIF nodes whose time constants do not convert are
+/// loaded for resource counting and named there (see [`load_nir_resources`]).
+fn import_with(
+    path: &Path,
+    bytes: Vec<u8>,
+    dt: Option<f64>,
+    mut undetermined: Option<&mut Vec<String>>,
+) -> Result<Network, ModelError> {
     let err = |r: String| nerr(path, r);
     let len = bytes.len() as u64;
     let file = hdf5_pure::File::from_bytes(bytes)
@@ -1033,10 +1113,20 @@ fn import(path: &Path, bytes: Vec<u8>, dt: Option<f64>) -> Result<Network, Model
         let g = nodes_group.group(name).map_err(|e| node_err(h5(e)))?;
         raw.push(read_node(&g, name, len).map_err(node_err)?);
     }
-    let kinds: Vec<Kind> = raw
-        .iter()
-        .map(|n| parse_node(n, dt).map_err(|r| err(format!("node `{}` ({}): {r}", n.name, n.kind))))
-        .collect::<Result<_, _>>()?;
+    let mut kinds: Vec<Kind> = Vec::with_capacity(raw.len());
+    for n in &raw {
+        let kind = match (parse_node(n, dt), undetermined.as_deref_mut()) {
+            (Err(_), Some(list)) if n.kind == "LIF" || n.kind == "CubaLIF" => {
+                let k = lif_resources(n);
+                if k.is_ok() {
+                    list.push(n.name.clone());
+                }
+                k
+            }
+            (k, _) => k,
+        };
+        kinds.push(kind.map_err(|r| err(format!("node `{}` ({}): {r}", n.name, n.kind)))?);
+    }
 
     // Edges.
     let index: BTreeMap<&str, usize> = names

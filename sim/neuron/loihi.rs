@@ -95,6 +95,114 @@ pub fn lif_step(u: &mut i32, v: &mut i32, a_in: i64, p: &LifParams) -> bool {
     fired
 }
 
+/// Neurons per call of [`lif_step8`].
+pub const LANES8: usize = 8;
+
+/// `sign(y) * ((|y| * k) >> 12)` in 32-bit arithmetic, for `|y| < 2^23` and `k <= 4096`:
+/// [`trunc0`]`(y * k)` with the product split at bit 12 (`|y| = h 2^12 + l`, so
+/// `(|y| k) >> 12 = h k + (l k >> 12)`, each term below 2^24), so that eight lanes fit
+/// vector registers.
+#[inline(always)]
+fn trunc0_mul32(y: i32, k: i32) -> i32 {
+    let s = y >> 31;
+    let m = (y ^ s) - s;
+    let r = (m >> DECAY_SHIFT) * k + (((m & (DECAY_UNITY as i32 - 1)) * k) >> DECAY_SHIFT);
+    (r ^ s) - s
+}
+
+/// A layer's [`LifParams`] as [`lif_step8`] reads them, worked out once per pass.
+#[derive(Debug, Clone, Copy)]
+pub struct Lif8 {
+    /// Current and voltage decay factors, `4096 - du - 1` and `4096 - dv`.
+    ku: i32,
+    kv: i32,
+    /// The weight exponent as a left and a right shift (one of them 0).
+    shl: u32,
+    shr: u32,
+    /// `vth << 6`.
+    thr: i32,
+    /// Inputs with `|a| < limit` keep every intermediate within 32 bits; 0 turns
+    /// [`lif_step8`] off (a weight exponent too large for any).
+    limit: i32,
+}
+
+impl Lif8 {
+    /// The constants of `p`.
+    pub fn new(p: &LifParams) -> Lif8 {
+        let (shl, shr) = (p.weight_exp.max(0) as u32, (-p.weight_exp).max(0) as u32);
+        // |x << 6| < 2^26 with x = (a << shl) >> shr: then the decayed current is below
+        // 2^23 + 2^26 and the voltage sum below 2^28 in magnitude.
+        let limit = if shl <= 20 { 1i32 << (20 - shl) } else { 0 };
+        Lif8 {
+            ku: (DECAY_UNITY - p.du as i64 - 1) as i32,
+            kv: (DECAY_UNITY - p.dv as i64) as i32,
+            shl,
+            shr,
+            // vth < 2^23 (LifParams::new), so vth << 6 < 2^29.
+            thr: (p.vth << ACT_SHIFT) as i32,
+            limit,
+        }
+    }
+}
+
+/// [`lif_step`] for eight neurons at once in 32-bit lanes (the compiler's vector code),
+/// each with its own bias (`bias`: `bias_mant << bias_exp`, below 2^23 in magnitude by
+/// [`LifParams::new`]); `a` is the raw accumulated input (before the weight exponent)
+/// and is cleared.
+///
+/// Returns `(fired, active)` as lane bit masks (`active`: neurons not at rest with no
+/// input and no bias, those [`lif_step`] would be called for). Exactly what [`lif_step`]
+/// gives lane by lane: every intermediate is kept within 32 bits, and where it could not
+/// be (an input `|a| >= limit`, a current or voltage of `2^23` or more in magnitude) the
+/// function changes nothing and returns `None`, for the caller to step the lanes one by
+/// one. A lane at rest with no input and no bias stays at rest, as [`lif_step`] is not
+/// called for it.
+#[inline(always)]
+pub fn lif_step8(
+    a: &mut [i32; LANES8],
+    u: &mut [i32; LANES8],
+    v: &mut [i32; LANES8],
+    bias: &[i32; LANES8],
+    k: &Lif8,
+) -> Option<(u32, u32)> {
+    const M: i32 = MAX_UV as i32;
+    let mut ok = true;
+    for j in 0..LANES8 {
+        ok &= (a[j] > -k.limit) & (a[j] < k.limit) & (u[j] > -M) & (u[j] < M);
+        ok &= (v[j] > -M) & (v[j] < M);
+    }
+    if !ok {
+        return None;
+    }
+    let mut fired = [false; LANES8];
+    let mut active = [false; LANES8];
+    for j in 0..LANES8 {
+        active[j] = (a[j] | u[j] | v[j] | bias[j]) != 0;
+        let x = (a[j] << k.shl) >> k.shr;
+        let decayed = trunc0_mul32(u[j], k.ku) + (x << ACT_SHIFT);
+        // Lava wraps once (see lif_step): above M down by 2M, at or below -M up by 2M.
+        let nu = if decayed > M {
+            decayed - 2 * M
+        } else if decayed <= -M {
+            decayed + 2 * M
+        } else {
+            decayed
+        };
+        let nv = (trunc0_mul32(v[j], k.kv) + nu + bias[j]).clamp(-(M - 1), M - 1);
+        fired[j] = nv > k.thr;
+        u[j] = nu;
+        v[j] = if fired[j] { 0 } else { nv };
+        a[j] = 0;
+    }
+    let mut f = 0u32;
+    let mut act = 0u32;
+    for j in 0..LANES8 {
+        f |= (fired[j] as u32) << j;
+        act |= (active[j] as u32) << j;
+    }
+    Some((f, act))
+}
+
 /// How Lava's Dense encodes a weight matrix, decided from its signs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SignMode {
@@ -154,6 +262,91 @@ mod tests {
 
     fn params(du: u32, dv: u32, vth: i64) -> LifParams {
         LifParams::new(du, dv, vth, 0, 0, 0).unwrap()
+    }
+
+    /// A splitmix64 stream: test inputs without a dependency.
+    fn mix(x: &mut u64) -> u64 {
+        *x = x.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = *x;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    #[test]
+    fn lif_step8_equals_lif_step_lane_by_lane() {
+        let mut r = 7u64;
+        let mut fast = 0;
+        for case in 0..20_000 {
+            let du = [0, 1, 2047, 4094, 4095][case % 5] as u32;
+            let dv = [0, 205, 4095, 4096][(case / 5) % 4] as u32;
+            let exp = [-3, 0, 0, 2, 6, 21][(case / 20) % 6];
+            let vth = (mix(&mut r) % (1 << 17)) as i64;
+            let p = LifParams::new(du, dv, vth, 0, 0, exp).unwrap();
+            let k = Lif8::new(&p);
+            // Magnitudes from tiny to beyond the 32-bit limits, some lanes at rest.
+            let pick = |r: &mut u64| -> i32 {
+                let bits = if mix(r).is_multiple_of(8) {
+                    mix(r) % 28
+                } else {
+                    mix(r) % 18
+                };
+                let m = (mix(r) % (1u64 << bits)) as i64;
+                let v = if mix(r).is_multiple_of(2) { m } else { -m };
+                if mix(r).is_multiple_of(3) {
+                    0
+                } else {
+                    v as i32
+                }
+            };
+            let mut a = [0; LANES8];
+            let mut u = [0; LANES8];
+            let mut v = [0; LANES8];
+            let mut b = [0; LANES8];
+            for j in 0..LANES8 {
+                a[j] = pick(&mut r);
+                u[j] = pick(&mut r);
+                v[j] = pick(&mut r).clamp(-(MAX_UV as i32 - 1), MAX_UV as i32 - 1);
+                b[j] = if case % 7 == 0 {
+                    pick(&mut r) % (1 << 20)
+                } else {
+                    0
+                };
+            }
+            let (mut a2, mut u2, mut v2) = (a, u, v);
+            let got = lif_step8(&mut a2, &mut u2, &mut v2, &b, &k);
+            let mut want = (0u32, 0u32);
+            let (mut u1, mut v1) = (u, v);
+            for j in 0..LANES8 {
+                if (a[j] | u[j] | v[j]) == 0 && b[j] == 0 {
+                    continue;
+                }
+                want.1 |= 1 << j;
+                let pj = LifParams {
+                    bias: b[j] as i64,
+                    ..p
+                };
+                if lif_step(
+                    &mut u1[j],
+                    &mut v1[j],
+                    weight_exp_shift(a[j] as i64, exp),
+                    &pj,
+                ) {
+                    want.0 |= 1 << j;
+                }
+            }
+            match got {
+                Some(g) => {
+                    fast += 1;
+                    assert_eq!(g, want, "case {case}: a {a:?} u {u:?} v {v:?}");
+                    assert_eq!((u2, v2, a2), (u1, v1, [0; LANES8]), "case {case}");
+                }
+                // Refused: nothing touched.
+                None => assert_eq!((a2, u2, v2), (a, u, v)),
+            }
+        }
+        // Most cases take the 32-bit path, so the comparison above is not vacuous.
+        assert!(fast > 3_000, "{fast}");
     }
 
     #[test]

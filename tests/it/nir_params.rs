@@ -143,3 +143,53 @@ fn cli_names_file_node_and_field_with_exit_2() {
     let v: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
     assert_eq!(v["ok"], serde_json::json!(true));
 }
+
+/// The per-neuron `bias_mant` NIR import keeps (`lif_leak_per_neuron.nir`) runs: the
+/// engine takes each neuron's `bias_mant << bias_exp` and its spikes, u and v equal the
+/// dense reference's at every step; and the biases matter (v differs from the same
+/// network with them removed).
+#[test]
+fn per_neuron_bias_runs_as_the_dense_reference() {
+    use neurochip::dense;
+    use neurochip::engine::{Engine, Frame, Layout, RunOptions, Stimulus};
+    let chip = neurochip::chip::load("loihi2").unwrap();
+    let net = ok("lif_leak_per_neuron.nir");
+    let mut plain = net.clone();
+    let fc1 = plain.index_of("fc1").unwrap();
+    plain.layers[fc1].channel.bias_mant = None;
+    let frames: Vec<Frame> = (0..12)
+        .map(|t| {
+            let data = (0..net.input.len())
+                .map(|i| u32::from((i * 7 + t * 3) % 5 == 0))
+                .collect();
+            Frame::new(net.input, data).unwrap()
+        })
+        .collect();
+    let run = |net: &Network| {
+        let layout = Layout::sequential(&chip, net).unwrap();
+        let eng = Engine::new(&chip, net, &layout, &RunOptions::default()).unwrap();
+        let mask = eng.trace_mask(None).unwrap();
+        let got: Vec<_> = eng
+            .simulate_traced(Stimulus::Steps(&frames), false, &mask)
+            .unwrap()
+            .step_traces
+            .into_iter()
+            .map(Option::unwrap)
+            .collect();
+        let (_, want) = dense::run_steps(eng.hw(), &frames).unwrap();
+        for (l, (g, w)) in got.iter().zip(&want).enumerate() {
+            assert_eq!(
+                (&g.spikes, &g.v, &g.u),
+                (&w.spikes, &w.v, &w.u),
+                "layer {l}"
+            );
+        }
+        (eng.hw().layers[0].lif_bias.clone(), got)
+    };
+    let (bias, got) = run(&net);
+    // bias_mant (0, 410, 819, 1229, 1639, 2048, 2458, -3277) << 1.
+    assert_eq!(bias, vec![0, 820, 1638, 2458, 3278, 4096, 4916, -6554]);
+    let (none, base) = run(&plain);
+    assert!(none.is_empty());
+    assert_ne!(got[0].v, base[0].v, "the per-neuron biases change fc1's v");
+}

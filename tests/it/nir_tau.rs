@@ -140,22 +140,47 @@ fn bad_time_steps_are_errors() {
 #[test]
 fn cli_dt_on_map_and_run() {
     let model = "tests/data/nir/lif_norse.nir";
-    // Without --dt: exit 2, the node named.
-    let r = neurochip(&["map", "--chip", "loihi2", "--model", model]);
+    // `run` without --dt: exit 2, the node named (its decays cannot be worked out).
+    let r = neurochip(&["run", "--chip", "loihi2", "--model", model, "--frames", "1"]);
     assert_eq!(r.code, 2, "{}", r.stderr);
     assert!(
         r.stderr.contains("cuba2") && r.stderr.contains("--dt"),
         "{}",
         r.stderr
     );
-    // With it: maps, and the JSON records the time step.
+    // `map` only counts resources: without --dt it maps, naming the nodes whose decays
+    // are undetermined; with it, the JSON records the time step and names none.
+    let r = neurochip(&["map", "--chip", "loihi2", "--model", model, "--json"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let mut without: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
+    assert_eq!(without["dt_s"], serde_json::Value::Null);
+    assert_eq!(
+        without["lif_decays_undetermined"],
+        serde_json::json!(["cuba2", "lif1"])
+    );
     let r = neurochip(&[
         "map", "--chip", "loihi2", "--model", model, "--dt", "1e-3", "--json",
     ]);
     assert_eq!(r.code, 0, "{}", r.stderr);
-    let v: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
+    let mut v: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
     assert_eq!(v["dt_s"], serde_json::json!(1e-3));
     assert_eq!(v["ok"], serde_json::json!(true));
+    assert!(v.get("lif_decays_undetermined").is_none(), "{v}");
+    // The resources do not depend on the decays: everything but the time step agrees.
+    for x in [&mut v, &mut without] {
+        let o = x.as_object_mut().unwrap();
+        o.remove("dt_s");
+        o.remove("lif_decays_undetermined");
+    }
+    assert_eq!(v, without);
+    // The table says so too.
+    let r = neurochip(&["map", "--chip", "loihi2", "--model", model]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    assert!(
+        r.stdout.contains("cuba2, lif1 are undetermined") && r.stdout.contains("--dt"),
+        "{}",
+        r.stdout
+    );
     // Bad values are usage errors on both commands.
     for cmd in ["map", "run"] {
         for bad in ["0", "-0.001", "nan", "inf", "abc"] {

@@ -80,10 +80,52 @@ fn pilotnet_nir_is_the_toml_network() {
     assert!(rb.traces.iter().any(|t| t.spikes.iter().any(|&n| n > 0)));
 }
 
-/// Without --dt the file's 0.02 s time constant is refused, naming the node: the error
-/// that issue 10 started from, now with its remedy.
+/// Without --dt the file's 0.02 s time constant is refused for a run, naming the node: the
+/// error that issue 10 started from, now with its remedy. `map` needs no time step (it
+/// counts resources): the file maps as it is, onto the cores it takes at any --dt.
 #[test]
 fn pilotnet_nir_needs_its_time_step() {
+    let r = neurochip(&[
+        "map",
+        "--chip",
+        "loihi2",
+        "--model",
+        "models/zoo/pilotnet-lif.nir",
+        "--json",
+    ]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let v: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
+    assert_eq!(v["ok"], serde_json::json!(true));
+    let und = v["lif_decays_undetermined"].as_array().unwrap();
+    assert!(und.iter().any(|n| n == "conv1_lif"), "{und:?}");
+    let r2 = neurochip(&[
+        "map",
+        "--chip",
+        "loihi2",
+        "--model",
+        "models/zoo/pilotnet-lif.nir",
+        "--dt",
+        "1e-3",
+        "--json",
+    ]);
+    let v2: serde_json::Value = serde_json::from_str(&r2.stdout).unwrap();
+    assert_eq!(v["resources"], v2["resources"]);
+    assert_eq!(v["layers"], v2["layers"]);
+    let r = neurochip(&[
+        "run",
+        "--chip",
+        "loihi2",
+        "--model",
+        "models/zoo/pilotnet-lif.nir",
+        "--frames",
+        "1",
+    ]);
+    assert_eq!(r.code, 2, "{}", r.stderr);
+    assert!(
+        r.stderr.contains("conv1_lif") && r.stderr.contains("--dt"),
+        "{}",
+        r.stderr
+    );
     let e = load_nir(&root().join("models/zoo/pilotnet-lif.nir"))
         .unwrap_err()
         .to_string();

@@ -612,3 +612,87 @@ fn cli_trace_out_writes_the_same_as_npy() {
         r.stderr
     );
 }
+
+/// Loihi `bias_mant` per neuron (conv1) and per channel (conv2) runs in the engine as in
+/// the dense reference, at every step, on the 5-core sequential layout and on the
+/// mapper's spatial tiles; and the biases change the run (some neurons fire from their
+/// bias alone), so the comparison is not of two silent networks.
+#[test]
+fn loihi_per_neuron_bias_engine_equals_dense() {
+    let chip = chip::load("loihi2").unwrap();
+    let mut net = ball_loihi2(3);
+    let with_bias = |net: &mut Network, name: &str, values: Vec<i64>| {
+        let l = net.index_of(name).unwrap();
+        let layer = &mut net.layers[l];
+        if let neurochip::model::Neuron::Lif {
+            bias_mant,
+            bias_exp,
+            ..
+        } = &mut layer.neuron
+        {
+            *bias_mant = values[0];
+            *bias_exp = 3;
+        }
+        layer.channel.bias_mant = Some(values);
+    };
+    let plain = net.clone();
+    // conv1: 8 x 30 x 30 neurons, a few strongly positive (they fire with no input), most
+    // zero, some negative; conv2: one value per channel.
+    let n1 = net.layers[net.index_of("conv1").unwrap()].out_shape.len();
+    let per_neuron: Vec<i64> = (0..n1 as i64)
+        .map(|i| match i % 13 {
+            0 => 400,
+            1 | 2 => -(i % 97),
+            _ => 0,
+        })
+        .collect();
+    with_bias(&mut net, "conv1", per_neuron);
+    with_bias(&mut net, "conv2", (0..16).map(|c| c * 7 - 50).collect());
+    let input: Vec<Frame> = (0..8).map(|k| random_frame(70 + k as u64, 0.1)).collect();
+    let placement = neurochip::map::map(&chip, &net, &Default::default());
+    assert!(placement.ok, "{:?}", placement.violations);
+    let layouts = [
+        Layout::sequential(&chip, &net).unwrap(),
+        neurochip::experiment::layout_of(&chip, &net, &placement).unwrap(),
+    ];
+    for (k, layout) in layouts.iter().enumerate() {
+        let eng = Engine::new(&chip, &net, layout, &RunOptions::default()).unwrap();
+        let got = traced(&eng, &input);
+        let (_, want) = dense::run_steps(eng.hw(), &input).unwrap();
+        for (l, (g, w)) in got.iter().zip(&want).enumerate() {
+            let what = format!("layout {k} layer {l}");
+            assert_eq!(g.spikes, w.spikes, "{what} spikes");
+            assert_eq!(g.v, w.v, "{what} v");
+            assert_eq!(g.u, w.u, "{what} u");
+        }
+    }
+    let biased = traced(&engine(&chip, &net, &RunOptions::default()), &input);
+    let unbiased = traced(&engine(&chip, &plain, &RunOptions::default()), &input);
+    let total = |t: &StepTrace| t.spikes.iter().map(|&x| x as u64).sum::<u64>();
+    assert!(
+        total(&biased[0]) > total(&unbiased[0]),
+        "conv1's positive biases add spikes: {} vs {}",
+        total(&biased[0]),
+        total(&unbiased[0])
+    );
+    assert_ne!(biased[1].v, unbiased[1].v, "conv2's channel biases move v");
+}
+
+/// A per-neuron `bias_mant` whose `<< bias_exp` leaves the 24-bit state is refused by
+/// `Engine::new` with the layer's name, as a uniform one is.
+#[test]
+fn loihi_per_neuron_bias_out_of_range_is_an_error() {
+    let chip = chip::load("loihi2").unwrap();
+    let mut net = ball_loihi2(3);
+    let l = net.index_of("conv2").unwrap();
+    if let neurochip::model::Neuron::Lif { bias_exp, .. } = &mut net.layers[l].neuron {
+        *bias_exp = 24;
+    }
+    net.layers[l].channel.bias_mant = Some((0..16).map(|c| c % 2).collect());
+    let layout = Layout::sequential(&chip, &net).unwrap();
+    let Err(e) = Engine::new(&chip, &net, &layout, &RunOptions::default()) else {
+        panic!("a bias beyond 24 bits was accepted");
+    };
+    let e = e.to_string();
+    assert!(e.contains("conv2") && e.contains("24-bit"), "{e}");
+}

@@ -10,24 +10,40 @@ use crate::neuron::Arith;
 
 /// `row += scale(w)` (wrapping), element by element.
 ///
-/// In blocks of [`ADD_BLOCK`] whose sums are all computed before any is stored: the compiler
-/// cannot see that the accumulator and the weights never overlap through the closures around
-/// this loop, and a plain loop stays scalar.
+/// In blocks of [`ADD_BLOCK`] (then one of half that, then single elements) whose sums
+/// are all computed before any is stored: the compiler cannot see that the accumulator and
+/// the weights never overlap through the closures around this loop, and a plain loop stays
+/// scalar. Rows are a few positions times the output channels (8 to 64 on the shipped
+/// networks), so the half block takes most of what the full ones leave.
 #[inline]
 fn add_row(row: &mut [i32], w: &[i32], scale: impl Fn(i32) -> i32) {
     let mut rc = row.chunks_exact_mut(ADD_BLOCK);
     let mut wc = w.chunks_exact(ADD_BLOCK);
     for (a, x) in (&mut rc).zip(&mut wc) {
-        let sum: [i32; ADD_BLOCK] = std::array::from_fn(|k| a[k].wrapping_add(scale(x[k])));
-        a.copy_from_slice(&sum);
+        add_block::<ADD_BLOCK>(a, x, &scale);
+    }
+    let (row, w) = (rc.into_remainder(), wc.remainder());
+    let mut rc = row.chunks_exact_mut(ADD_BLOCK / 2);
+    let mut wc = w.chunks_exact(ADD_BLOCK / 2);
+    for (a, x) in (&mut rc).zip(&mut wc) {
+        add_block::<{ ADD_BLOCK / 2 }>(a, x, &scale);
     }
     for (a, &x) in rc.into_remainder().iter_mut().zip(wc.remainder()) {
         *a = a.wrapping_add(scale(x));
     }
 }
 
-/// Neurons per block of [`add_row`]: two SSE vectors.
-const ADD_BLOCK: usize = 8;
+/// One block of [`add_row`]: `a` and `x` hold `N` elements each.
+#[inline(always)]
+fn add_block<const N: usize>(a: &mut [i32], x: &[i32], scale: &impl Fn(i32) -> i32) {
+    if let (Ok(a), Ok(x)) = (<&mut [i32; N]>::try_from(a), <&[i32; N]>::try_from(x)) {
+        let sum: [i32; N] = std::array::from_fn(|k| a[k].wrapping_add(scale(x[k])));
+        *a = sum;
+    }
+}
+
+/// Neurons per full block of [`add_row`]: four SSE vectors.
+const ADD_BLOCK: usize = 16;
 
 impl Sim<'_> {
     /// Integrates a batch into the layer's accumulator (all modes but the chip rule).

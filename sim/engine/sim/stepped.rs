@@ -117,45 +117,162 @@ impl Sim<'_> {
     }
 }
 
+/// Neurons per block of [`lif_pass`]'s rest test: two SSE vectors of each state array.
+const LIF_BLOCK: usize = 8;
+
+/// Whether every element of `a`, `u` and `v` is zero: one OR over blocks whose length the
+/// compiler knows, so that it becomes vector ORs and one test.
+#[inline]
+fn at_rest(a: &[i32; LIF_BLOCK], u: &[i32; LIF_BLOCK], v: &[i32; LIF_BLOCK]) -> bool {
+    let mut m = [0i32; LIF_BLOCK / 2];
+    for k in 0..LIF_BLOCK / 2 {
+        let h = k + LIF_BLOCK / 2;
+        m[k] = a[k] | u[k] | v[k] | a[h] | u[h] | v[h];
+    }
+    (m[0] | m[1]) | (m[2] | m[3]) == 0
+}
+
+/// [`lif_pass`] over the neurons `base..base + a.len()` (state slices `a`, `u`, `v`;
+/// per-neuron bias `bias` where it varies): spikes to `out` with their slot, active
+/// neurons counted into `slot_active`. `ri` is the index into `runs` of the run that holds
+/// the last neuron seen (neurons come in increasing order).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn lif_block(
+    base: usize,
+    a: &mut [i32],
+    u: &mut [i32],
+    v: &mut [i32],
+    bias: Option<&[i64]>,
+    params: &LifParams,
+    runs: &[(u32, u32)],
+    ri: &mut usize,
+    out: &mut Vec<(u32, i32, u32)>,
+    slot_active: &mut [u64],
+) {
+    for (j, ((a, u), v)) in a.iter_mut().zip(u).zip(v).enumerate() {
+        let nb = bias.map_or(params.bias, |b| b[j]);
+        if (*a | *u | *v) == 0 && nb == 0 {
+            continue;
+        }
+        let k = base + j;
+        while runs[*ri].0 as usize <= k {
+            *ri += 1;
+        }
+        let sl = runs[*ri].1;
+        slot_active[sl as usize] += 1;
+        let x = loihi::weight_exp_shift(*a as i64, params.weight_exp);
+        *a = 0;
+        let p = LifParams {
+            bias: nb,
+            ..*params
+        };
+        if loihi::lif_step(u, v, x, &p) {
+            out.push((k as u32, 1, sl));
+        }
+    }
+}
+
+/// The block of neurons `base..base + 8` that [`loihi::lif_step8`] stepped: its `active`
+/// lanes counted into their slots' `slot_active`, its `fired` lanes to `out`, in order.
+/// `ri` as in [`lif_block`].
+#[inline(always)]
+fn attribute(
+    base: usize,
+    fired: u32,
+    active: u32,
+    runs: &[(u32, u32)],
+    ri: &mut usize,
+    out: &mut Vec<(u32, i32, u32)>,
+    slot_active: &mut [u64],
+) {
+    if active == 0 {
+        return;
+    }
+    // The block's lanes run by run (one run for most blocks; a layer split by C-order
+    // chunks changes slot every few neurons of the channel-last state).
+    let end = base + LIF_BLOCK;
+    let mut lo = base;
+    while lo < end {
+        while runs[*ri].0 as usize <= lo {
+            *ri += 1;
+        }
+        let (hi, sl) = ((runs[*ri].0 as usize).min(end), runs[*ri].1);
+        let mask = ((1u32 << (hi - lo)) - 1) << (lo - base);
+        slot_active[sl as usize] += (active & mask).count_ones() as u64;
+        let mut f = fired & mask;
+        while f != 0 {
+            out.push((base as u32 + f.trailing_zeros(), 1, sl));
+            f &= f - 1;
+        }
+        lo = hi;
+    }
+}
+
 /// Loihi's update of a LIF layer: one pass over the state, then the spikes (to `out` as
 /// `(C-order index, 1, slot)`); counts per slot the neurons that were not idle at rest
 /// (`slot_active`: a read of an idle neuron costs less energy than an update).
+///
+/// `bias` is the effective bias per neuron (channel-last, as the state) where it varies
+/// over the layer, empty where `params.bias` applies to every neuron.
 pub(super) fn lif_pass(
     p: &PLayer,
     params: LifParams,
+    bias: &[i64],
     st: &mut LayerState,
     out: &mut Vec<(u32, i32, u32)>,
     slot_spikes: &mut [u64],
     slot_active: &mut [u64],
 ) {
     let (f, np) = (p.f, p.p);
-    // One tight pass over the state, a run of one slot's neurons at a time; the few
-    // spikes are addressed afterwards.
+    // One tight pass over the state; the few spikes are addressed afterwards. A neuron at
+    // rest (u = v = 0) with no input and no bias stays at rest (same result, no
+    // arithmetic; the timing model still charges the update): most of a layer is, so
+    // whole blocks of them are skipped on one test, whichever slots hold them (a layer
+    // split by C-order chunks alternates slots every few neurons of the channel-last
+    // state). A neuron that computes finds its slot from the runs, in order.
     let (acc, u, v) = (&mut st.acc, &mut st.u, &mut st.v);
-    let mut start = 0usize;
-    for &(end, sl) in &p.runs {
-        let end = end as usize;
-        let mut active = 0u64;
-        let run = acc[start..end]
-            .iter_mut()
-            .zip(&mut u[start..end])
-            .zip(&mut v[start..end]);
-        for (q, ((a, u), v)) in (start..end).zip(run) {
-            if (*a | *u | *v) == 0 && params.bias == 0 {
-                // At rest with no input: the step leaves it at rest (same result,
-                // no arithmetic); the timing model still charges the update.
+    let skip = params.bias == 0 && bias.is_empty();
+    let bias = (!bias.is_empty()).then_some(bias);
+    let k8 = loihi::Lif8::new(&params);
+    let runs = &p.runs[..];
+    let mut ri = 0usize;
+    let mut ca = acc.chunks_exact_mut(LIF_BLOCK);
+    let mut cu = u.chunks_exact_mut(LIF_BLOCK);
+    let mut cv = v.chunks_exact_mut(LIF_BLOCK);
+    let mut base = 0usize;
+    for ((a, uu), vv) in (&mut ca).zip(&mut cu).zip(&mut cv) {
+        let b = bias.map(|b| &b[base..base + LIF_BLOCK]);
+        if let (Ok(a8), Ok(u8), Ok(v8)) = (
+            <&mut [i32; LIF_BLOCK]>::try_from(&mut *a),
+            <&mut [i32; LIF_BLOCK]>::try_from(&mut *uu),
+            <&mut [i32; LIF_BLOCK]>::try_from(&mut *vv),
+        ) {
+            if skip && at_rest(a8, u8, v8) {
+                base += LIF_BLOCK;
                 continue;
             }
-            active += 1;
-            let x = loihi::weight_exp_shift(*a as i64, params.weight_exp);
-            *a = 0;
-            if loihi::lif_step(u, v, x, &params) {
-                out.push((q as u32, 1, sl));
+            let b8: [i32; LIF_BLOCK] = match b {
+                // Below 2^23 in magnitude (LifParams::new checks each neuron's bias).
+                Some(b) => std::array::from_fn(|j| b[j] as i32),
+                None => [params.bias as i32; LIF_BLOCK],
+            };
+            if let Some((fired, active)) = loihi::lif_step8(a8, u8, v8, &b8, &k8) {
+                attribute(base, fired, active, runs, &mut ri, out, slot_active);
+                base += LIF_BLOCK;
+                continue;
             }
         }
-        slot_active[sl as usize] += active;
-        start = end;
+        lif_block(base, a, uu, vv, b, &params, runs, &mut ri, out, slot_active);
+        base += LIF_BLOCK;
     }
+    let b = bias.map(|b| &b[base..]);
+    let (a, uu, vv) = (
+        ca.into_remainder(),
+        cu.into_remainder(),
+        cv.into_remainder(),
+    );
+    lif_block(base, a, uu, vv, b, &params, runs, &mut ri, out, slot_active);
     for e in out.iter_mut() {
         let q = e.0 as usize;
         st.spikes[q] += 1;
