@@ -413,14 +413,21 @@ impl HwNet {
                 // Chips hold at most 9-bit weights; 2^15 keeps int32 sums safe. Checked in
                 // a pass of its own, then converted: a collect into a `Result` per weight
                 // was most of an engine's set-up for a large dense layer (`run`, issue 15).
-                let fits = |x: f32| round_even(x).abs() < (1 << 15) as f32;
-                if let Some(&x) = v.iter().find(|&&x| !fits(x)) {
-                    return Err(unsupported(
-                        &name,
-                        format!("value {x} is not a chip integer"),
-                    ));
+                // `round_even(x).abs() < 2^15` exactly when `|x| < 32767.5` (32767.5 rounds
+                // to the even 32768; NaN fails both), and below 2^22 `round_even` is the
+                // magic-number sum: both passes are branch-free and vectorise.
+                let fits = |x: f32| x.abs() < 32767.5;
+                if !v.iter().fold(true, |ok, &x| ok & fits(x)) {
+                    if let Some(&x) = v.iter().find(|&&x| !fits(x)) {
+                        return Err(unsupported(
+                            &name,
+                            format!("value {x} is not a chip integer"),
+                        ));
+                    }
                 }
-                Ok(v.iter().map(|&x| round_even(x) as i32).collect())
+                Ok(v.iter()
+                    .map(|&x| ((x + ROUND_MAGIC) - ROUND_MAGIC) as i32)
+                    .collect())
             };
             let mut acts = Vec::new();
             let mut lif_bias: Vec<i64> = Vec::new();
@@ -664,16 +671,21 @@ fn act_param(n: &Neuron, which: usize) -> f64 {
     }
 }
 
+/// `1.5 * 2^23`: `(x + ROUND_MAGIC) - ROUND_MAGIC` rounds `x` to the nearest integer, ties
+/// to even, for `|x| < 2^22` (see [`round_even`]).
+const ROUND_MAGIC: f32 = 12_582_912.0;
+
 /// `x.round_ties_even()`, without a libm call for the magnitudes weights have: adding and
 /// taking away 1.5 x 2^23 leaves `x` rounded to an integer, ties to even (IEEE
 /// round-to-nearest-even, the only mode Rust runs in), exactly for `|x| < 2^22`. A
 /// network's weights are rounded every time an engine is built (`run` builds one per
 /// call), and `rintf` per weight was a tenth of a Loihi ball `run` of 10 frames.
-#[inline]
+/// `round_all` inlines the same sum for the values it accepts (all below 2^15); this
+/// whole-range form is what its test checks the trick against.
+#[cfg(test)]
 fn round_even(x: f32) -> f32 {
-    const MAGIC: f32 = 12_582_912.0;
     if x.abs() < 4_194_304.0 {
-        (x + MAGIC) - MAGIC
+        (x + ROUND_MAGIC) - ROUND_MAGIC
     } else {
         x.round_ties_even()
     }
@@ -735,6 +747,32 @@ mod tests {
         for x in xs {
             let (a, b) = (round_even(x), x.round_ties_even());
             assert!(a == b || (a.is_nan() && b.is_nan()), "{x}: {a} vs {b}");
+        }
+    }
+
+    /// `round_all`'s fast rule (`|x| < 32767.5`, then the magic-number sum) accepts exactly
+    /// the values whose `round_ties_even` is below 2^15 in magnitude, and gives that value.
+    #[test]
+    fn chip_integer_rule_is_round_ties_even_below_2_15() {
+        let mut xs: Vec<f32> = vec![f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 0.0, -0.0];
+        for c in [32766.5f32, 32767.0, 32767.5, 32768.0, 32768.5] {
+            let mut y = c;
+            for _ in 0..4 {
+                y = y.next_down();
+            }
+            for _ in 0..9 {
+                xs.extend([y, -y]);
+                y = y.next_up();
+            }
+        }
+        xs.extend((0..70_000).map(|i| (i as f32 - 35_000.0) * 0.937 + 0.5));
+        for x in xs {
+            let old = x.round_ties_even().abs() < (1 << 15) as f32;
+            assert_eq!(x.abs() < 32767.5, old, "{x}");
+            if old {
+                let fast = ((x + ROUND_MAGIC) - ROUND_MAGIC) as i32;
+                assert_eq!(fast, x.round_ties_even() as i32, "{x}");
+            }
         }
     }
 
