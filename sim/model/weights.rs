@@ -199,7 +199,15 @@ impl Source {
                     Err(zip::result::ZipError::FileNotFound) => return Ok(None),
                     Err(e) => return Err(werr(file, format!("array `{name}`: {e}"))),
                 };
-                let npy = npyz::NpyFile::new(entry)
+                // Inflated whole first, then parsed from memory: read element by element
+                // through the deflate stream, a Loihi ball model's 800 k weights were most
+                // of what `run` spends before its first frame (issue 15). The declared size
+                // only sizes the buffer (capped: a corrupt header cannot claim memory).
+                let mut entry = entry;
+                let mut bytes = Vec::with_capacity(entry.size().min(1 << 26) as usize);
+                std::io::Read::read_to_end(&mut entry, &mut bytes)
+                    .map_err(|e| werr(file, format!("array `{name}`: {e}")))?;
+                let npy = npyz::NpyFile::new(&bytes[..])
                     .map_err(|e| werr(file, format!("array `{name}`: {e}")))?;
                 read_npy(file, name, npy).map(Some)
             }
