@@ -142,6 +142,10 @@ pub struct HwLayer {
     /// Akida: one activation per output channel, where `act_step` / `threshold` are given
     /// per channel (empty: [`Self::neuron`]'s applies to every channel).
     pub acts: Vec<akida::Activation>,
+    /// Loihi: the effective bias `bias_mant << bias_exp` of each neuron (C order over
+    /// [`Self::out_shape`]) where `bias_mant` is given per channel or neuron and varies
+    /// (empty: [`Self::neuron`]'s bias applies to every neuron).
+    pub lif_bias: Vec<i64>,
     /// Neuron.
     pub neuron: HwNeuron,
     /// DynapCNN quantisation scale (1 elsewhere).
@@ -336,6 +340,9 @@ impl HwNet {
             let mut pool = None;
             let mut post_shape = out_shape;
             let mut neuron = &wl.neuron;
+            // The per-neuron parameters go with the neuron (a NIR LIF node that is not fused
+            // into its conv or linear layer is a member layer of its own).
+            let mut neuron_channel = &wl.channel;
             for &m in &members[1..] {
                 let l = &net.layers[m];
                 if !matches!(l.neuron, Neuron::None) {
@@ -343,6 +350,7 @@ impl HwNet {
                         return Err(unsupported(&l.name, "two neurons in one hardware layer"));
                     }
                     neuron = &l.neuron;
+                    neuron_channel = &l.channel;
                 }
                 if matches!(l.op, Op::GlobalAvgPool) {
                     if pool.is_some() {
@@ -402,23 +410,28 @@ impl HwNet {
             let fbias = wl.bias.as_deref();
             let mut scale = 1.0f32;
             let round_all = |v: &[f32]| -> Result<Vec<i32>, NeuronError> {
-                v.iter()
-                    .map(|&x| {
-                        let r = round_even(x);
-                        // Chips hold at most 9-bit weights; 2^15 keeps int32 sums safe.
-                        if r.abs() < (1 << 15) as f32 {
-                            Ok(r as i32)
-                        } else {
-                            Err(unsupported(
-                                &name,
-                                format!("value {x} is not a chip integer"),
-                            ))
-                        }
-                    })
-                    .collect()
+                // Chips hold at most 9-bit weights; 2^15 keeps int32 sums safe. Checked in
+                // a pass of its own, then converted: a collect into a `Result` per weight
+                // was most of an engine's set-up for a large dense layer (`run`, issue 15).
+                // `round_even(x).abs() < 2^15` exactly when `|x| < 32767.5` (32767.5 rounds
+                // to the even 32768; NaN fails both), and below 2^22 `round_even` is the
+                // magic-number sum: both passes are branch-free and vectorise.
+                let fits = |x: f32| x.abs() < 32767.5;
+                if !v.iter().fold(true, |ok, &x| ok & fits(x)) {
+                    if let Some(&x) = v.iter().find(|&&x| !fits(x)) {
+                        return Err(unsupported(
+                            &name,
+                            format!("value {x} is not a chip integer"),
+                        ));
+                    }
+                }
+                Ok(v.iter()
+                    .map(|&x| ((x + ROUND_MAGIC) - ROUND_MAGIC) as i32)
+                    .collect())
             };
             let mut acts = Vec::new();
-            if !wl.channel.is_empty() && arith == Arith::Dynapcnn {
+            let mut lif_bias: Vec<i64> = Vec::new();
+            if (!wl.channel.is_empty() || !neuron_channel.is_empty()) && arith == Arith::Dynapcnn {
                 return Err(unsupported(
                     &name,
                     "per-channel neuron parameters are Akida's and Loihi's",
@@ -499,11 +512,35 @@ impl HwNet {
                         .map(|q| q.weight_bits)
                         .unwrap_or(chip.quantization.weight_bits);
                     let exp = wl.quant.map(|q| q.weight_exp).unwrap_or(0);
-                    if wl.channel.bias_mant.is_some() {
-                        return Err(unsupported(
-                            &name,
-                            "per-neuron `bias_mant` is read but not yet run by the engine",
-                        ));
+                    // `bias_mant` per channel or per neuron: each neuron's `bias_mant <<
+                    // bias_exp`, checked as Lava checks the layer's one bias.
+                    if let Some(bs) = &neuron_channel.bias_mant {
+                        let (c, np) = (out_shape.c, out_shape.h * out_shape.w);
+                        let per_channel = bs.len() == c;
+                        if !per_channel && bs.len() != out_shape.len() {
+                            return Err(unsupported(
+                                &name,
+                                format!(
+                                    "`bias_mant` has {} values; the layer has {c} output \
+                                     channels and {} neurons",
+                                    bs.len(),
+                                    out_shape.len()
+                                ),
+                            ));
+                        }
+                        lif_bias = (0..out_shape.len())
+                            .map(|i| {
+                                let b = bs[if per_channel { i / np } else { i }];
+                                loihi::LifParams::new(du, dv, vth, b, bias_exp, 0)
+                                    .map(|p| p.bias)
+                                    .map_err(|r| unsupported(&name, r))
+                            })
+                            .collect::<Result<_, _>>()?;
+                        if lif_bias.iter().all(|&b| b == lif_bias[0]) {
+                            // One value after all (the first, which the model's
+                            // `bias_mant` holds): the layer's own bias below.
+                            lif_bias.clear();
+                        }
                     }
                     let mut w = if wl.drawn {
                         drawn_integers(&wt.data, wl.synapse_count() / f, bits, true)
@@ -516,7 +553,7 @@ impl HwNet {
                     (w, vec![0; f], HwNeuron::Lif(p))
                 }
                 Arith::Akida => {
-                    if wl.channel.bias_mant.is_some() {
+                    if neuron_channel.bias_mant.is_some() {
                         return Err(unsupported(&name, "`bias_mant` is a Loihi parameter"));
                     }
                     let n = match *neuron {
@@ -598,6 +635,7 @@ impl HwNet {
                 bias,
                 groups: groups_n,
                 acts,
+                lif_bias,
                 neuron: hw_neuron,
                 scale,
             });
@@ -633,16 +671,21 @@ fn act_param(n: &Neuron, which: usize) -> f64 {
     }
 }
 
+/// `1.5 * 2^23`: `(x + ROUND_MAGIC) - ROUND_MAGIC` rounds `x` to the nearest integer, ties
+/// to even, for `|x| < 2^22` (see [`round_even`]).
+const ROUND_MAGIC: f32 = 12_582_912.0;
+
 /// `x.round_ties_even()`, without a libm call for the magnitudes weights have: adding and
 /// taking away 1.5 x 2^23 leaves `x` rounded to an integer, ties to even (IEEE
 /// round-to-nearest-even, the only mode Rust runs in), exactly for `|x| < 2^22`. A
 /// network's weights are rounded every time an engine is built (`run` builds one per
 /// call), and `rintf` per weight was a tenth of a Loihi ball `run` of 10 frames.
-#[inline]
+/// `round_all` inlines the same sum for the values it accepts (all below 2^15); this
+/// whole-range form is what its test checks the trick against.
+#[cfg(test)]
 fn round_even(x: f32) -> f32 {
-    const MAGIC: f32 = 12_582_912.0;
     if x.abs() < 4_194_304.0 {
-        (x + MAGIC) - MAGIC
+        (x + ROUND_MAGIC) - ROUND_MAGIC
     } else {
         x.round_ties_even()
     }
@@ -704,6 +747,32 @@ mod tests {
         for x in xs {
             let (a, b) = (round_even(x), x.round_ties_even());
             assert!(a == b || (a.is_nan() && b.is_nan()), "{x}: {a} vs {b}");
+        }
+    }
+
+    /// `round_all`'s fast rule (`|x| < 32767.5`, then the magic-number sum) accepts exactly
+    /// the values whose `round_ties_even` is below 2^15 in magnitude, and gives that value.
+    #[test]
+    fn chip_integer_rule_is_round_ties_even_below_2_15() {
+        let mut xs: Vec<f32> = vec![f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 0.0, -0.0];
+        for c in [32766.5f32, 32767.0, 32767.5, 32768.0, 32768.5] {
+            let mut y = c;
+            for _ in 0..4 {
+                y = y.next_down();
+            }
+            for _ in 0..9 {
+                xs.extend([y, -y]);
+                y = y.next_up();
+            }
+        }
+        xs.extend((0..70_000).map(|i| (i as f32 - 35_000.0) * 0.937 + 0.5));
+        for x in xs {
+            let old = x.round_ties_even().abs() < (1 << 15) as f32;
+            assert_eq!(x.abs() < 32767.5, old, "{x}");
+            if old {
+                let fast = ((x + ROUND_MAGIC) - ROUND_MAGIC) as i32;
+                assert_eq!(fast, x.round_ties_even() as i32, "{x}");
+            }
         }
     }
 
