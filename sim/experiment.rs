@@ -78,6 +78,26 @@ pub fn load_model_resources(p: &Path, dt: Option<f64>) -> anyhow::Result<(Networ
     model::load_resources(&path, dt).with_context(|| format!("cannot load model `{}`", p.display()))
 }
 
+/// What `map --json` prints for one placement (the Python package's `map` returns the
+/// same): the placement, `dt_s` (the NIR time step the model was read with; null: time
+/// constants in steps), `memory_budget` (the text output's budget table) and, only where
+/// some are, `lif_decays_undetermined` (the NIR LIF nodes whose time constants did not
+/// convert, mapped without their decays: see [`load_model_resources`]).
+pub fn map_report(
+    chip: &ChipSpec,
+    p: &Placement,
+    dt: Option<f64>,
+    undetermined: &[String],
+) -> serde_json::Result<serde_json::Value> {
+    let mut v = serde_json::to_value(p)?;
+    v["dt_s"] = serde_json::json!(dt);
+    v["memory_budget"] = serde_json::to_value(map::advice::budget(chip, p))?;
+    if !undetermined.is_empty() {
+        v["lif_decays_undetermined"] = serde_json::json!(undetermined);
+    }
+    Ok(v)
+}
+
 /// The shipped trace the default job runs on, and its ground truth.
 pub const DEFAULT_TRACE: &str = "traces/rally.raw";
 /// Ground truth of [`DEFAULT_TRACE`].

@@ -72,11 +72,12 @@ fn map(
         ..MapOptions::default()
     };
     let chip = experiment::load_chip(chip).map_err(err)?;
-    let net = experiment::load_model_dt(Path::new(model), check_dt(dt)?).map_err(err)?;
+    // As `map`: NIR time constants in seconds load without `dt` (resources do not depend
+    // on the decays), the nodes left undetermined named in the report.
+    let (net, und) =
+        experiment::load_model_resources(Path::new(model), check_dt(dt)?).map_err(err)?;
     let p = py.detach(|| neurochip::map::map(&chip, &net, &opts));
-    // As `map --json`: the NIR time step the model was read with (null: in steps).
-    let mut v = serde_json::to_value(&p).map_err(|e| err(e.into()))?;
-    v["dt_s"] = serde_json::json!(dt);
+    let v = experiment::map_report(&chip, &p, dt, &und).map_err(|e| err(e.into()))?;
     Ok((p.ok, json(&v)?))
 }
 

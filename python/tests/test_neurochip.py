@@ -189,8 +189,14 @@ def test_dt_reads_nir_time_constants_in_seconds_as_the_cli_does():
     got = neurochip.map("loihi2", model, dt=1e-4)
     assert got == cli_json("map", "--chip", "loihi2", "--model", model, "--dt", "1e-4")
     assert got["dt_s"] == 1e-4
+    # map only counts resources: without dt it loads the file as it is, as the CLI does,
+    # naming the LIF nodes whose decays it left undetermined; run still needs dt.
+    bare = neurochip.map("loihi2", model)
+    assert bare == cli_json("map", "--chip", "loihi2", "--model", model)
+    assert bare["lif_decays_undetermined"]
+    assert bare["layers"] == got["layers"]
     with pytest.raises(neurochip.NeurochipError, match="--dt"):
-        neurochip.map("loihi2", model)
+        neurochip.run("loihi2", model, input=np.zeros((1, 4)))
     for bad in [0.0, -1e-3, float("nan")]:
         with pytest.raises(neurochip.NeurochipError, match="positive number of seconds"):
             neurochip.run("loihi2", model, input=np.zeros((1, 4)), dt=bad)

@@ -86,19 +86,9 @@ pub fn run_map(a: MapArgs) -> anyhow::Result<Outcome> {
         undetermined.push(und);
     }
     if a.json {
-        // `dt_s`: the NIR time step the model was read with (null: time constants in steps).
-        // `lif_decays_undetermined` (only where some are): the LIF nodes whose time
-        // constants did not convert at that step, mapped without their decays.
         let mut values = Vec::with_capacity(placements.len());
         for ((chip, p), und) in chips.iter().zip(&placements).zip(&undetermined) {
-            let mut v = serde_json::to_value(p)?;
-            v["dt_s"] = serde_json::json!(a.dt);
-            // The text output's memory budget, for scripts.
-            v["memory_budget"] = serde_json::to_value(map::advice::budget(chip, p))?;
-            if !und.is_empty() {
-                v["lif_decays_undetermined"] = serde_json::json!(und);
-            }
-            values.push(v);
+            values.push(neurochip::experiment::map_report(chip, p, a.dt, und)?);
         }
         let text = if values.len() == 1 {
             serde_json::to_string_pretty(&values[0])?
