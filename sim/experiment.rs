@@ -31,6 +31,17 @@ pub const DEFAULT_PAIRS: &[(&str, &str)] = &[
     ("loihi2", "models/ball-loihi2-trained.toml"),
 ];
 
+/// The shipped trained ball detector of a chip's family ([`DEFAULT_PAIRS`]: DynapCNN /
+/// Speck, Akida, Loihi): the model `run` and `plot` take when no `--model` is given.
+pub fn default_model(chip: &ChipSpec) -> &'static str {
+    let i = match chip.family {
+        Family::Dynapcnn(_) => 0,
+        Family::Akida(_) => 1,
+        Family::Loihi(_) => 2,
+    };
+    DEFAULT_PAIRS[i].1
+}
+
 /// Resolves a model, input or ground-truth path: as given, else relative to the shipped
 /// repository (so the defaults work from any working directory).
 pub fn resolve_path(p: &Path) -> PathBuf {

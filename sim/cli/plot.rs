@@ -42,9 +42,11 @@ struct SimArgs {
     /// Chip name or chip file.
     #[arg(long, default_value = "speck2f")]
     chip: String,
-    /// Model file.
-    #[arg(long, default_value = "models/ball-dynapcnn-trained.toml")]
-    model: PathBuf,
+    /// Model file [default: the chip family's trained ball detector:
+    /// models/ball-dynapcnn-trained.toml (DynapCNN, Speck), models/ball-akida-trained.toml
+    /// (Akida), models/ball-loihi2-trained.toml (Loihi)].
+    #[arg(long)]
+    model: Option<PathBuf>,
     /// Input, as `run --input`.
     #[arg(long, default_value = super::run::DEFAULT_TRACE)]
     input: PathBuf,
@@ -88,7 +90,11 @@ fn simulated(
 ) -> anyhow::Result<Outcome> {
     let chip = load_chip(&a.chip)?;
     super::check_dynapcnn_rule(a.dynapcnn_rule.as_deref(), &chip)?;
-    let net = load_model_dt(&a.model, a.dt)?;
+    let model = a
+        .model
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(neurochip::experiment::default_model(&chip)));
+    let net = load_model_dt(&model, a.dt)?;
     let gt = default_gt(&a.input, &a.gt);
     let inputs = load_inputs(&a.input, gt.as_deref(), a.frames, net.input)?;
     let truth = gt.as_deref().map(load_truth).transpose()?;

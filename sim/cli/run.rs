@@ -25,9 +25,11 @@ pub struct RunArgs {
     /// Chip name or chip file.
     #[arg(long, default_value = "speck2f")]
     pub chip: String,
-    /// Model file.
-    #[arg(long, default_value = "models/ball-dynapcnn-trained.toml")]
-    pub model: PathBuf,
+    /// Model file [default: the chip family's trained ball detector:
+    /// models/ball-dynapcnn-trained.toml (DynapCNN, Speck), models/ball-akida-trained.toml
+    /// (Akida), models/ball-loihi2-trained.toml (Loihi)].
+    #[arg(long)]
+    pub model: Option<PathBuf>,
     /// Input: a `.npy` binary frame (H x W) or frame sequence (N x H x W), or an event
     /// recording (`.raw`, `.dat`, `.csv`, `.aedat4`) cut into 1 ms ROI frames.
     #[arg(long, default_value = DEFAULT_TRACE)]
@@ -196,7 +198,11 @@ pub fn run_run(a: RunArgs) -> anyhow::Result<Outcome> {
     }
     let chip = load_chip(&a.chip)?;
     super::check_dynapcnn_rule(a.dynapcnn_rule.as_deref(), &chip)?;
-    let net = load_model_dt(&a.model, a.dt)?;
+    let model = a
+        .model
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(neurochip::experiment::default_model(&chip)));
+    let net = load_model_dt(&model, a.dt)?;
     let gt = default_gt(&a.input, &a.gt);
     let source = super::map::input_source(&a.speck.input_source);
     let frames = a.frames.unwrap_or_else(|| default_frames(&a.input));

@@ -276,3 +276,28 @@ fn table_renders_the_paper_rows_in_every_format() {
         "{md}"
     );
 }
+
+/// Without `--model`, `run` takes the chip family's trained ball detector, so that `run
+/// --chip loihi2` or `--chip akd1000` runs the paper's network for that chip instead of
+/// being refused the DynapCNN one.
+#[test]
+fn run_without_model_takes_the_chip_familys_trained_detector() {
+    for (chip, model, file) in [
+        ("akd1000", "ball-akida", "models/ball-akida-trained.toml"),
+        ("loihi2", "ball-loihi2", "models/ball-loihi2-trained.toml"),
+        (
+            "speck2f",
+            "ball-dynapcnn-trained",
+            "models/ball-dynapcnn-trained.toml",
+        ),
+    ] {
+        let r = neurochip(&["run", "--chip", chip, "--frames", "2", "--json"]);
+        assert_eq!(r.code, 0, "{chip}: {}", r.stderr);
+        let v: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
+        assert_eq!(v["model"], model, "{chip}");
+        let explicit = neurochip(&[
+            "run", "--chip", chip, "--model", file, "--frames", "2", "--json",
+        ]);
+        assert_eq!(r.stdout, explicit.stdout, "{chip}");
+    }
+}
