@@ -759,7 +759,13 @@ fn write_model(
          Written by the trainer: edit the trainer, not this file.",
         net.name, cfg.epochs, cfg.batch, cfg.lr, cfg.seed, cfg.shift_px
     );
-    let text = neurochip::train::emit::model_toml(net, &file, &header)
+    // Named as the shipped DynapCNN detector is (`<source>-trained`), so that reports tell
+    // the trained model from the random-weight one it came from.
+    let mut named = net.clone();
+    if !named.name.ends_with("-trained") {
+        named.name = format!("{}-trained", named.name);
+    }
+    let text = neurochip::train::emit::model_toml(&named, &file, &header)
         .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))
 }

@@ -135,8 +135,8 @@ fn default_job_maps_all_three_ball_models() {
     assert_eq!(r.code, 0, "{}{}", r.stdout, r.stderr);
     for m in [
         "ball-dynapcnn-trained on speck2f: maps",
-        "ball-akida on akd1000 (mode all-nps): maps",
-        "ball-loihi2 on loihi2: maps",
+        "ball-akida-trained on akd1000 (mode all-nps): maps",
+        "ball-loihi2-trained on loihi2: maps",
     ] {
         assert!(r.stdout.contains(m), "{m} missing in\n{}", r.stdout);
     }

@@ -283,8 +283,16 @@ fn table_renders_the_paper_rows_in_every_format() {
 #[test]
 fn run_without_model_takes_the_chip_familys_trained_detector() {
     for (chip, model, file) in [
-        ("akd1000", "ball-akida", "models/ball-akida-trained.toml"),
-        ("loihi2", "ball-loihi2", "models/ball-loihi2-trained.toml"),
+        (
+            "akd1000",
+            "ball-akida-trained",
+            "models/ball-akida-trained.toml",
+        ),
+        (
+            "loihi2",
+            "ball-loihi2-trained",
+            "models/ball-loihi2-trained.toml",
+        ),
         (
             "speck2f",
             "ball-dynapcnn-trained",
