@@ -61,6 +61,32 @@ pub mod synth;
 pub mod truth;
 pub mod writer;
 
+/// Test data shared by the decoders' fast-vs-exact tests.
+#[cfg(test)]
+pub(crate) mod testdata {
+    /// The body (after the `%` header lines) of a real recording in
+    /// `../shared/data/events/`; `None`, with a line saying so, where the file is absent.
+    pub fn shared_recording_body(name: &str) -> Option<Vec<u8>> {
+        let p = format!(
+            "{}/../shared/data/events/{name}",
+            env!("CARGO_MANIFEST_DIR")
+        );
+        let Ok(file) = std::fs::read(&p) else {
+            println!("skipping: {p} is absent");
+            return None;
+        };
+        let mut at = 0;
+        while file.get(at) == Some(&b'%') {
+            at += file[at..]
+                .iter()
+                .position(|&b| b == b'\n')
+                .expect("header line")
+                + 1;
+        }
+        Some(file[at..].to_vec())
+    }
+}
+
 /// One change-detection event.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
 pub struct Event {

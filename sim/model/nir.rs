@@ -822,11 +822,10 @@ fn check_reset(v_reset: &Array) -> Result<(), String> {
 /// Reads one chip field of a converted neuron (for the uniformity checks of [`lif_node`]).
 type ChipField = fn(&lif::LavaFields) -> i64;
 
-/// A `LIF` / `CubaLIF` node as one Loihi LIF layer: each neuron converted by
-/// [`lif::lava_fields`]; `du`, `dv` and `vth` must come out the same for every neuron
-/// (an error naming the NIR fields that differ otherwise), the bias may differ: then
-/// `bias_mant` is kept per neuron (one `bias_exp` for all, [`lif::bias_exponent`]).
-fn lif_node(n: &RawNode, dt: Option<f64>) -> Result<(Neuron, ChannelParams, Vec<usize>), String> {
+/// A `LIF` / `CubaLIF` node's parameter arrays, in the order [`lif_node`] and
+/// [`lif_resources`] read them (threshold, tau, r, v_leak, v_reset, then CubaLIF's tau_syn
+/// and w_in), with their defaults; and whether the node is a CubaLIF.
+fn lif_spec(n: &RawNode) -> (bool, Vec<(&'static str, Option<f64>)>) {
     let cuba = n.kind == "CubaLIF";
     let tau_field = if cuba { "tau_mem" } else { "tau" };
     let mut spec = vec![
@@ -839,6 +838,16 @@ fn lif_node(n: &RawNode, dt: Option<f64>) -> Result<(Neuron, ChannelParams, Vec<
     if cuba {
         spec.extend([("tau_syn", None), ("w_in", Some(1.0))]);
     }
+    (cuba, spec)
+}
+
+/// A `LIF` / `CubaLIF` node as one Loihi LIF layer: each neuron converted by
+/// [`lif::lava_fields`]; `du`, `dv` and `vth` must come out the same for every neuron
+/// (an error naming the NIR fields that differ otherwise), the bias may differ: then
+/// `bias_mant` is kept per neuron (one `bias_exp` for all, [`lif::bias_exponent`]).
+fn lif_node(n: &RawNode, dt: Option<f64>) -> Result<(Neuron, ChannelParams, Vec<usize>), String> {
+    let (cuba, spec) = lif_spec(n);
+    let tau_field = spec[1].0;
     let (len, param_shape, a) = n.neuron_arrays(&spec)?;
     check_reset(&a[4])?;
     let at = |i: usize| {
@@ -913,18 +922,7 @@ fn lif_node(n: &RawNode, dt: Option<f64>) -> Result<(Neuron, ChannelParams, Vec<
 /// positive, in whatever unit) checked as [`lif_node`] checks them, its Loihi values left
 /// undetermined (zeros: never simulated).
 fn lif_resources(n: &RawNode) -> Result<Kind, String> {
-    let cuba = n.kind == "CubaLIF";
-    let tau_field = if cuba { "tau_mem" } else { "tau" };
-    let mut spec = vec![
-        ("v_threshold", None),
-        (tau_field, None),
-        ("r", None),
-        ("v_leak", Some(0.0)),
-        ("v_reset", Some(0.0)),
-    ];
-    if cuba {
-        spec.extend([("tau_syn", None), ("w_in", Some(1.0))]);
-    }
+    let (cuba, spec) = lif_spec(n);
     let (_, param_shape, a) = n.neuron_arrays(&spec)?;
     check_reset(&a[4])?;
     let taus = [Some(&a[1]), cuba.then(|| &a[5])];

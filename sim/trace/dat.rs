@@ -317,25 +317,14 @@ mod tests {
     /// lenient problem counts, and takes every block of the clean file.
     #[test]
     fn trace_dat_fast_loop_agrees_with_the_exact_one_on_the_evk4_recording() {
-        let p = concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../shared/data/events/evk4_imx636_same_recording.dat"
-        );
-        let Ok(file) = std::fs::read(p) else {
-            println!("skipping: {p} is absent");
+        let Some(body) =
+            crate::trace::testdata::shared_recording_body("evk4_imx636_same_recording.dat")
+        else {
             return;
         };
-        let mut at = 0;
-        while file[at] == b'%' {
-            at += file[at..]
-                .iter()
-                .position(|&b| b == b'\n')
-                .expect("header line")
-                + 1;
-        }
         // The type and size bytes, then the records as (timestamp, word).
-        let head = [file[at], file[at + 1]];
-        let records: Vec<(u32, u32)> = file[at + 2..]
+        let head = [body[0], body[1]];
+        let records: Vec<(u32, u32)> = body[2..]
             .chunks_exact(8)
             .map(|c| {
                 (

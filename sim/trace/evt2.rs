@@ -427,23 +427,11 @@ mod tests {
     /// problem counts and `other` count, and takes nearly every block of the clean file.
     #[test]
     fn trace_evt2_fast_loop_agrees_with_the_exact_one_on_the_gen3_recording() {
-        let p = concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../shared/data/events/gen3_640x480_evt2.raw"
-        );
-        let Ok(file) = std::fs::read(p) else {
-            println!("skipping: {p} is absent");
+        let Some(body) = crate::trace::testdata::shared_recording_body("gen3_640x480_evt2.raw")
+        else {
             return;
         };
-        let mut at = 0;
-        while file[at] == b'%' {
-            at += file[at..]
-                .iter()
-                .position(|&b| b == b'\n')
-                .expect("header line")
-                + 1;
-        }
-        let words: Vec<u32> = file[at..]
+        let words: Vec<u32> = body
             .chunks_exact(4)
             .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
             .collect();

@@ -834,23 +834,11 @@ mod tests {
 
     #[test]
     fn trace_evt3_fast_loop_agrees_with_the_exact_one_on_the_evk4_recording() {
-        let p = concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../shared/data/events/evk4_imx636_evt3.raw"
-        );
-        let Ok(file) = std::fs::read(p) else {
-            println!("skipping: {p} is absent");
+        let Some(body) = crate::trace::testdata::shared_recording_body("evk4_imx636_evt3.raw")
+        else {
             return;
         };
-        let mut at = 0;
-        while file[at] == b'%' {
-            at += file[at..]
-                .iter()
-                .position(|&b| b == b'\n')
-                .expect("header line")
-                + 1;
-        }
-        let words: Vec<u16> = file[at..]
+        let words: Vec<u16> = body
             .chunks_exact(2)
             .map(|c| u16::from_le_bytes([c[0], c[1]]))
             .collect();
