@@ -64,6 +64,16 @@ pub mod writer;
 /// Test data shared by the decoders' fast-vs-exact tests.
 #[cfg(test)]
 pub(crate) mod testdata {
+    /// Marsaglia's xorshift64 from `s`: cheap, seeded noise for the decoders' tests.
+    pub fn xorshift(mut s: u64) -> impl FnMut() -> u64 {
+        move || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            s
+        }
+    }
+
     /// The body (after the `%` header lines) of a real recording in
     /// `../shared/data/events/`; `None`, with a line saying so, where the file is absent.
     pub fn shared_recording_body(name: &str) -> Option<Vec<u8>> {

@@ -350,13 +350,7 @@ mod tests {
         assert!(fast.0 == exact.0, "events differ on the whole recording");
         assert_eq!(fast.2, exact.2);
         assert_eq!(fast.3 .1, 0, "{:?} blocks fast, exact", fast.3);
-        let mut s = 0x2545_f491_4f6c_dd1du64;
-        let mut rand = move || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            s
-        };
+        let mut rand = crate::trace::testdata::xorshift(0x2545_f491_4f6c_dd1d);
         for round in 0..60 {
             let from = rand() as usize % records.len();
             let mut r = records[from..(from + 6000).min(records.len())].to_vec();

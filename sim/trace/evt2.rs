@@ -449,13 +449,7 @@ mod tests {
         assert_eq!((fast.2, fast.3), (exact.2, exact.3));
         let (f, e) = fast.4;
         assert!(e * 100 <= f, "{f} blocks fast, {e} exact");
-        let mut s = 0x2545_f491_4f6c_dd1du64;
-        let mut rand = move || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            s
-        };
+        let mut rand = crate::trace::testdata::xorshift(0x2545_f491_4f6c_dd1d);
         let highs: Vec<usize> = (0..words.len())
             .filter(|&i| words[i] >> 28 == 0x8)
             .collect();

@@ -689,13 +689,7 @@ mod tests {
 
     #[test]
     fn trace_evt3_fast_loop_agrees_with_the_exact_one() {
-        let mut s = 0x9e37_79b9_7f4a_7c15u64;
-        let mut rand = move || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            s
-        };
+        let mut rand = crate::trace::testdata::xorshift(0x9e37_79b9_7f4a_7c15);
         for round in 0..400 {
             // Clean streams of the common types, then ones with now and then anything.
             let rare = [0u64, 0, 2, 50, 1000][round % 5];
@@ -706,7 +700,7 @@ mod tests {
             let mut words: Vec<u16> = vec![0x8000, 0x0001];
             words.extend((0..n).flat_map(|_| {
                 let r = rand();
-                if rare > 0 && r % rare == 0 {
+                if rare > 0 && r.is_multiple_of(rare) {
                     return vec![(r >> 8) as u16];
                 }
                 let v = (r >> 16) as u16;
@@ -823,14 +817,7 @@ mod tests {
         last.expect("runs")
     }
 
-    fn xorshift(mut s: u64) -> impl FnMut() -> u64 {
-        move || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            s
-        }
-    }
+    use crate::trace::testdata::xorshift;
 
     #[test]
     fn trace_evt3_fast_loop_agrees_with_the_exact_one_on_the_evk4_recording() {
