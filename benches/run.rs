@@ -6,16 +6,28 @@
 //! most twice that a frame); `.npy` frame loading; and one 3 x 224 x 224 uint8 image through
 //! AkidaNet 0.5/224 on the akd1000's mapped layout, on one thread (issue 9: under 50 ms).
 //!
+//! Each rally group splits its run into its parts on the same frames: `frames_only` (the
+//! recording decoded and cut), `engine_only` (those frames, already cut, through the engine
+//! `run` builds: the mapper's layout, carried state, no report) and `engine_and_report`
+//! (the same with the report summed as `run` sums it). The rally frames of the DynapCNN
+//! ball network carry about 6x the synaptic events of the engine bench's frame, so
+//! `engine_only` is the like-for-like reference for `run_from_rally`.
+//!
 //! `cargo bench --bench run`
+//!
+//! With `NEUROCHIP_DUMP_RALLY_FRAMES=DIR` set, each rally group also writes the frames it
+//! runs to `DIR/GROUP.npy` (uint8, N x 64 x 64): `scripts/sinabs_frame_bench.py --frames
+//! DIR/run_speck2f_ball.npy` runs sinabs on exactly these frames. For example
+//! `NEUROCHIP_DUMP_RALLY_FRAMES=/tmp cargo bench --bench run -- run_speck2f_ball/frames_only`.
 
 use std::path::Path;
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use neurochip::engine::{Engine, Layout, RunOptions};
+use neurochip::engine::{Engine, Layout, RunOptions, Stimulus};
 use neurochip::experiment::{
-    default_gt, load_chip, load_model, load_truth, simulate_streamed, FrameSource, SimOptions,
-    DEFAULT_TRACE,
+    default_gt, load_chip, load_model, load_truth, run_engine, simulate_streamed, FrameSource,
+    SimOptions, DEFAULT_TRACE,
 };
 use neurochip::map::InputSource;
 use neurochip::model::Network;
@@ -81,7 +93,74 @@ fn rally(c: &mut Criterion, name: &str, chip: &str, net: Network, frames: usize)
             .len()
         })
     });
+    // The same frames, cut once beforehand, through the engine `run` builds.
+    let inputs = FrameSource::open(
+        input,
+        gt.as_deref(),
+        frames,
+        net.input,
+        InputSource::Host,
+        1,
+    )
+    .unwrap()
+    .drain()
+    .unwrap();
+    if let Some(dir) = std::env::var_os("NEUROCHIP_DUMP_RALLY_FRAMES") {
+        dump_frames(&Path::new(&dir).join(format!("{name}.npy")), &inputs);
+    }
+    let eng = run_engine(&chip, &net, &o)
+        .unwrap()
+        .expect("the network maps");
+    let stimuli: Vec<Stimulus<'_>> = inputs.iter().map(|i| Stimulus::Repeat(&i.frame)).collect();
+    let engine_only = || {
+        let mut carry = None;
+        let mut synops = 0;
+        for (i, &st) in stimuli.iter().enumerate() {
+            let origin = i as u64 * eng.span(st);
+            let (r, c) = if eng.carries_state() {
+                let (r, c) = eng
+                    .simulate_recorded(st, false, &[], i as u64, origin, carry.as_ref(), false)
+                    .unwrap();
+                (r, Some(c))
+            } else {
+                (eng.simulate_traced(st, false, &[]).unwrap(), None)
+            };
+            synops += r.stats.layers.iter().map(|l| l.counts.synops).sum::<u64>();
+            carry = c;
+        }
+        synops
+    };
+    // The split is only honest if the parts do the run's work: the same synaptic events.
+    assert_eq!(
+        engine_only(),
+        r.synops,
+        "{name}: engine_only runs other work than run"
+    );
+    g.bench_function("engine_only", |b| b.iter(engine_only));
+    g.bench_function("engine_and_report", |b| {
+        b.iter(|| {
+            let mut run = eng.stream(&[]);
+            let n = run.push(&stimuli).unwrap().len();
+            (n, run.finish(Vec::new()).synops)
+        })
+    });
     g.finish();
+}
+
+/// Writes `inputs` (single-channel frames of 0/1 pixels, as the rally's ROI frames are) as
+/// a uint8 `.npy` for the sinabs script.
+fn dump_frames(path: &Path, inputs: &[neurochip::experiment::Input]) {
+    let f = &inputs[0].frame;
+    if f.shape.c != 1 || f.shape.h != f.shape.w {
+        return;
+    }
+    let mut w = neurochip::trace::framing::NpyWriter::create(path, f.shape.h as u16).unwrap();
+    for i in inputs {
+        let px: Vec<u8> = i.frame.data.iter().map(|&v| v.min(255) as u8).collect();
+        w.push(&px).unwrap();
+    }
+    w.finish().unwrap();
+    eprintln!("wrote {} frames to {}", inputs.len(), path.display());
 }
 
 /// The engine bench's DynapCNN case (`benches/engine.rs`, `dynapcnn_ball_frame`): the

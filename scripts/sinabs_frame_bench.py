@@ -9,7 +9,13 @@ frame per forward (one time step, batch 1), on ONE CPU thread as neurochip's ben
 sinabs computes every layer densely, so its cost does not depend on activity.
 
 Set-up (a venv outside the repository): `python3 -m venv V && V/bin/pip install
-sinabs==3.1.3`, then `V/bin/python scripts/sinabs_frame_bench.py [frames]`.
+sinabs==3.1.3`, then `V/bin/python scripts/sinabs_frame_bench.py [frames]` (random
+sparse frames of the bench frame's 108 active pixels), or
+`V/bin/python scripts/sinabs_frame_bench.py --frames FILE.npy` to run the frames neurochip
+runs: `NEUROCHIP_DUMP_RALLY_FRAMES=DIR cargo bench --bench run -- run_speck2f_ball/frames_only`
+writes the rally frames of `benches/run.rs` (`run --frames 200` from traces/rally.raw) to
+DIR/run_speck2f_ball.npy (uint8, N x 64 x 64). Each round runs them in order as one stream
+(states carried from frame to frame, as `run` carries them), reset between rounds.
 Prints the median and the minimum of the per-frame wall time over rounds.
 """
 import statistics
@@ -22,7 +28,13 @@ import torch.nn as nn
 import sinabs.layers as sl
 
 torch.set_num_threads(1)
-frames = int(sys.argv[1]) if len(sys.argv) > 1 else 2000
+npy = None
+if len(sys.argv) > 2 and sys.argv[1] == "--frames":
+    npy = np.load(sys.argv[2])
+    assert npy.ndim == 3 and npy.shape[1:] == (64, 64), f"{sys.argv[2]}: not N x 64 x 64"
+    frames = npy.shape[0]
+else:
+    frames = int(sys.argv[1]) if len(sys.argv) > 1 else 2000
 
 
 def iaf():
@@ -48,13 +60,17 @@ except Exception as e:  # the timing does not depend on the weights: sinabs is d
 
 rng = np.random.default_rng(1)
 x = torch.zeros((frames, 1, 1, 64, 64))
-for t in range(frames):
-    idx = rng.choice(64 * 64, 108, replace=False)  # the bench frame's 108 active pixels
-    x[t, 0, 0].view(-1)[idx] = 1.0
+if npy is not None:
+    x[:, 0, 0] = torch.tensor(npy.astype(np.float32))
+    print(f"{frames} frames from {sys.argv[2]}, {int(npy.astype(bool).sum())} active pixels")
+else:
+    for t in range(frames):
+        idx = rng.choice(64 * 64, 108, replace=False)  # the bench frame's 108 active pixels
+        x[t, 0, 0].view(-1)[idx] = 1.0
 
 with torch.no_grad():
     for t in range(50):  # warm-up
-        net(x[t])
+        net(x[t % frames])
     rounds = []
     for r in range(5):
         for m in net:

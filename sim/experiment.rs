@@ -820,6 +820,18 @@ pub fn simulate_streamed(
     })
 }
 
+/// The engine [`simulate_streamed`] runs frames through for `o` (mapped placement, steps,
+/// carried state and chip-rule settings exactly as there), or None when the network does
+/// not map: for callers and benches that time the engine alone on a run's own frames
+/// (`benches/run.rs`, issue 15), apart from the framing and the report.
+pub fn run_engine(
+    chip: &ChipSpec,
+    net: &Network,
+    o: &SimOptions,
+) -> anyhow::Result<Option<Engine>> {
+    Ok(prepare(chip, net, o, 0)?.ok().map(|(_, eng, _)| eng))
+}
+
 /// The placement and, when the network maps, the engine and its trace mask for a run of
 /// `o` (`steps_given`: the input's steps, for `input_steps`).
 #[allow(clippy::type_complexity)]

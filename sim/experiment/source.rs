@@ -360,12 +360,15 @@ impl RoiFrames {
             shape.h == shape.w && shape.c == 1,
             "the model's input {shape} is not a square single-channel frame"
         );
-        let tracker = match gt {
-            Some(p) => Tracker::from_gt_csv(p)
-                .with_context(|| format!("cannot read ground truth {}", p.display()))?,
-            None => Tracker::Centroid,
-        };
-        let truth = gt.map(load_truth).transpose()?;
+        // Read once: the ROI follows the same rows the answers are scored against.
+        let truth = gt
+            .map(|p| {
+                load_truth(p).with_context(|| format!("cannot read ground truth {}", p.display()))
+            })
+            .transpose()?;
+        let tracker = truth
+            .as_ref()
+            .map_or(Tracker::Centroid, Tracker::from_truth);
         let start = truth
             .as_ref()
             .and_then(|t| t.first_visible())
@@ -413,9 +416,12 @@ impl RoiFrames {
             // With ground truth, only windows where the ball is in view are inferences worth
             // running (the paper's test frames all show the ball).
             let mut on_frame = |f: &framing::Frame| -> Option<(f32, f32)> {
+                // A pixel is set exactly when an event fell into the ROI: `events` says
+                // whether any is without counting the frame's 4,096 pixels every window.
+                let active = f.events > 0;
                 let wanted = match truth {
-                    Some(t) => t.at(f.t_start_us + f.window_us / 2).is_some() && f.set_pixels() > 0,
-                    None => f.set_pixels() > 0,
+                    Some(t) => active && t.at(f.t_start_us + f.window_us / 2).is_some(),
+                    None => active,
                 };
                 let take = wanted || (consecutive && *taken > 0);
                 if *taken < max_frames && take && failed.is_none() {

@@ -263,15 +263,18 @@ impl Rule16 {
         let n = (full + (tail > 0) as usize) * LANES;
         // One bounds check for the whole row; the blocks below iterate within it.
         let (v, w) = (&mut v[..n], &w[..n]);
-        let mut vb = v.chunks_exact_mut(LANES);
-        let mut wb = w.chunks_exact(LANES);
+        // As arrays of whole blocks: one counter for both (zipped chunk iterators checked
+        // each for its end at every block).
+        let (vb, _) = v.as_chunks_mut::<LANES>();
+        let (wb, _) = w.as_chunks::<LANES>();
         let mut o = base;
         // Whole blocks need no lane mask: the compiler drops the all-ones masking.
-        for (x, wi) in (&mut vb).zip(&mut wb).take(full) {
+        for (x, wi) in vb[..full].iter_mut().zip(&wb[..full]) {
             self.block(x, wi, &LIVE[LANES], o, spk);
             o += LANES as u32;
         }
-        if let (Some(x), Some(wi)) = (vb.next(), wb.next()) {
+        // The partial block, when there is one, is the last.
+        if let (true, Some(x), Some(wi)) = (tail > 0, vb.last_mut(), wb.last()) {
             self.block(x, wi, &LIVE[tail], o, spk);
         }
     }
@@ -279,13 +282,14 @@ impl Rule16 {
     /// The rule on one block of [`LANES`] neurons, lanes where `live` is 0 left as they
     /// were; the firing ones are pushed as `base + lane`.
     #[inline(always)]
-    fn block(&self, x: &mut [i16], w: &[i16], live: &[i16; LANES], base: u32, spk: &mut Vec<u32>) {
-        let (Ok(x), Ok(wi)) = (
-            <&mut [i16; LANES]>::try_from(x),
-            <&[i16; LANES]>::try_from(w),
-        ) else {
-            return;
-        };
+    fn block(
+        &self,
+        x: &mut [i16; LANES],
+        wi: &[i16; LANES],
+        live: &[i16; LANES],
+        base: u32,
+        spk: &mut Vec<u32>,
+    ) {
         let mut y = [0i16; LANES];
         let mut m = [0i16; LANES];
         for k in 0..LANES {

@@ -107,7 +107,12 @@ pub struct Frame {
 impl Frame {
     /// Number of pixels set.
     pub fn set_pixels(&self) -> usize {
-        self.pixels.iter().filter(|&&p| p != 0).count()
+        // Summed in bytes, 255 at a time, then widened: the compiler vectorises this in
+        // whole registers (a `filter().count()` widened every byte to 64 bits).
+        self.pixels
+            .chunks(255)
+            .map(|c| c.iter().map(|&p| u8::from(p != 0)).sum::<u8>() as usize)
+            .sum()
     }
 
     /// Centroid of the set pixels in sensor coordinates, if any is set.
@@ -260,13 +265,19 @@ impl Tracker {
     pub fn from_gt_csv(path: &Path) -> io::Result<Tracker> {
         let g = GroundTruth::load(path)
             .map_err(|e| io::Error::new(io::ErrorKind::InvalidData, e.to_string()))?;
-        Ok(Tracker::GroundTruth(
+        Ok(Tracker::from_truth(&g))
+    }
+
+    /// [`Tracker::GroundTruth`] from ground truth already read (what [`Self::from_gt_csv`]
+    /// gives for its file), for callers that score against the same file.
+    pub fn from_truth(g: &GroundTruth) -> Tracker {
+        Tracker::GroundTruth(
             g.rows
                 .iter()
                 .filter(|r| r.visible)
                 .map(|r| (r.t_us, r.x as f32, r.y as f32))
                 .collect(),
-        ))
+        )
     }
 
     /// The position to centre the next window on, given the frame just completed.
@@ -351,5 +362,39 @@ impl NpyWriter {
         f.write_all(&npy_header(self.frames, self.size))?;
         f.seek(SeekFrom::End(0))?;
         f.flush()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn set_pixels_counts_past_a_byte() {
+        // Counts summed in bytes must carry: 4,096 set, then every third pixel but the last
+        // (1,365), then none; a pixel other than 0 or 1 counts once.
+        let mut f = Frame {
+            index: 0,
+            t_start_us: 0,
+            window_us: 1000,
+            roi: Roi {
+                x0: 0,
+                y0: 0,
+                size: 64,
+            },
+            events: 0,
+            pixels: vec![1; 4096],
+        };
+        assert_eq!(f.set_pixels(), 4096);
+        for (i, p) in f.pixels.iter_mut().enumerate() {
+            *p = if i % 3 == 0 && i < 4095 {
+                2 + (i % 200) as u8
+            } else {
+                0
+            };
+        }
+        assert_eq!(f.set_pixels(), (0..4095).filter(|i| i % 3 == 0).count());
+        f.pixels.fill(0);
+        assert_eq!(f.set_pixels(), 0);
     }
 }

@@ -78,7 +78,26 @@ impl GroundTruth {
             if line.trim().is_empty() {
                 continue;
             }
-            let f: Vec<&str> = line.split(',').map(str::trim).collect();
+            // The first six fields in place (no allocation a line: a long file's rows are
+            // read on every run), and how many there are.
+            let mut f = [""; 6];
+            let mut nf = 0;
+            // Cut at the commas' byte offsets (an ASCII comma is always a char boundary):
+            // `split(',')`'s searcher cost more than the parsing.
+            let mut start = 0;
+            for end in line
+                .bytes()
+                .enumerate()
+                .filter_map(|(i, b)| (b == b',').then_some(i))
+                .chain([line.len()])
+            {
+                if let Some(slot) = f.get_mut(nf) {
+                    *slot = line[start..end].trim();
+                }
+                nf += 1;
+                start = end + 1;
+            }
+            let field = |i: usize| (i < nf).then(|| f[i]);
             if std::mem::take(&mut first) && f[0].parse::<u64>().is_err() {
                 continue;
             }
@@ -87,8 +106,8 @@ impl GroundTruth {
                 line: n + 1,
                 reason,
             };
-            if f.len() < 3 {
-                return Err(bad(format!("{} fields", f.len())));
+            if nf < 3 {
+                return Err(bad(format!("{nf} fields")));
             }
             let num = |i: usize, what: &str| -> Result<f64, TruthError> {
                 f[i].parse::<f64>()
@@ -102,15 +121,15 @@ impl GroundTruth {
             if rows.last().is_some_and(|r| r.t_us > t_us) {
                 return Err(bad(format!("time {t_us} goes back")));
             }
-            if f.len() > 3 && !f[3].is_empty() {
+            if nf > 3 && !f[3].is_empty() {
                 num(3, "radius_px")?;
             }
-            let visible = match f.get(4).copied() {
+            let visible = match field(4) {
                 None | Some("1") => true,
                 Some("0") => false,
                 Some(v) => return Err(bad(format!("visible `{v}` is neither 0 nor 1"))),
             };
-            let flight = match f.get(5) {
+            let flight = match field(5) {
                 Some(s) => Some(
                     s.parse::<i64>()
                         .map_err(|_| bad(format!("flight `{s}` is not a whole number")))?,
@@ -205,5 +224,33 @@ mod tests {
         assert!(g.rows.iter().all(|r| r.visible && r.flight.is_none()));
         assert_eq!(g.nearest(2500, 1000), None);
         assert_eq!(g.nearest(1900, 1000).map(|r| r.x), Some(3.0));
+    }
+
+    #[test]
+    fn fields_are_cut_at_commas_trimmed_and_counted() {
+        // Spaces around fields, an empty radius, columns past the sixth ignored, a trailing
+        // comma (an empty seventh field) and a comma-free line.
+        let g = load(" 0 , 1.5 ,2, ,0, 7 ,x,y\n1000,3,4,2,1,-2,\n").unwrap();
+        let r: Vec<_> = g
+            .rows
+            .iter()
+            .map(|r| (r.t_us, r.x, r.y, r.visible, r.flight))
+            .collect();
+        assert_eq!(
+            r,
+            [
+                (0, 1.5, 2.0, false, Some(7)),
+                (1000, 3.0, 4.0, true, Some(-2))
+            ]
+        );
+        // The field count of a short row, and an empty trailing field that is one.
+        let e = load("h\n10\n").unwrap_err().to_string();
+        assert!(e.contains(":2:") && e.contains("1 fields"), "{e}");
+        let e = load("h\n10,1,\n").unwrap_err().to_string();
+        assert!(e.contains(":2:") && e.contains("y_px ``"), "{e}");
+        let e = load("h\n10,1,2,3,\n").unwrap_err().to_string();
+        assert!(e.contains(":2:") && e.contains("visible ``"), "{e}");
+        let e = load("h\n10,1,2,3,1,\n").unwrap_err().to_string();
+        assert!(e.contains(":2:") && e.contains("flight ``"), "{e}");
     }
 }
