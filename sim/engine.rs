@@ -375,6 +375,9 @@ pub struct Engine {
     targeted: bool,
     /// Per hardware layer: which of its slots each input reaches.
     fans: Vec<fan::Fan>,
+    /// Per hardware layer: the neurons and synapse-memory words each input reaches on
+    /// each slot (`None`: worked out per event).
+    reach: Vec<Option<fan::Reach>>,
     /// The `max_terms` step model, when the chip times steps that way.
     step_terms: Option<StepTerms>,
     /// Per hardware layer: its core updates all its neurons at once (hard-coded LIF on a
@@ -753,11 +756,20 @@ impl Engine {
             .iter()
             .map(|l| lif_parallel && matches!(l.neuron, HwNeuron::Lif(_)))
             .collect();
+        let words = step_terms.map(|st| move |reach: u64| st.words(reach * st.weight_bits));
+        let words = words.as_ref().map(|w| w as &dyn Fn(u64) -> u64);
+        let reach: Vec<Option<fan::Reach>> = hw
+            .layers
+            .iter()
+            .zip(&prog)
+            .map(|(l, p)| fan::Reach::of(p, l.in_shape.len(), l.in_shape.h * l.in_shape.w, words))
+            .collect();
         let fans = hw
             .layers
             .iter()
             .zip(&prog)
-            .map(|(l, p)| fan::Fan::of(p, l.in_shape.len(), targeted))
+            .zip(&reach)
+            .map(|((l, p), r)| fan::Fan::of(p, l.in_shape.len(), targeted, r.as_ref()))
             .collect();
         Ok(Engine {
             chip: chip.clone(),
@@ -772,6 +784,7 @@ impl Engine {
             dests,
             targeted,
             fans,
+            reach,
             step_terms,
             parallel_update,
             coalesce,
@@ -1041,6 +1054,68 @@ mod tests {
             }
             assert_eq!(pooled(&eng), after_one, "{}", chip.name);
         }
+    }
+
+    /// The reach table's entry of every input and slot equals the walk over the event's
+    /// spans it replaces (neurons of the slot reached; their weights in whole words plus
+    /// the axon's entry), on each family's ball network, on sequential and mapped layouts
+    /// (Loihi 2's spatial tiles, C-order chunks, Akida's filter splits), every channel of
+    /// each input position included.
+    #[test]
+    fn reach_tables_equal_the_walk_over_each_event() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let (mut tabled, mut split) = (0, 0);
+        for (chip, model) in [
+            ("loihi2", "ball-loihi2"),
+            ("loihi", "ball-loihi2"),
+            ("speck2f", "ball-dynapcnn"),
+            ("akd1000", "ball-akida"),
+        ] {
+            let chip = crate::chip::load_path(&root.join(format!("chips/{chip}.toml"))).unwrap();
+            let net = crate::model::load(&root.join(format!("models/{model}.toml"))).unwrap();
+            let p = crate::map::map(&chip, &net, &crate::map::MapOptions::default());
+            let mut layouts = vec![Layout::sequential(&chip, &net).unwrap()];
+            if p.ok {
+                layouts.push(crate::experiment::layout_of(&chip, &net, &p).unwrap());
+            }
+            for layout in layouts {
+                let eng = Engine::new(&chip, &net, &layout, &RunOptions::default()).unwrap();
+                for (l, (pl, hw)) in eng.prog.iter().zip(&eng.hw.layers).enumerate() {
+                    let Some(rt) = &eng.reach[l] else { continue };
+                    tabled += 1;
+                    let mut multi = false;
+                    for idx in 0..hw.in_shape.len() {
+                        let mut slots_reached = 0;
+                        for s in 0..pl.slots.len() {
+                            let mut reach = 0usize;
+                            pl.for_spans(idx, |pos, n, _| reach += pl.reach(s, pos, n));
+                            let reads = match &eng.step_terms {
+                                Some(st) if reach > 0 => {
+                                    st.words(reach as u64 * st.weight_bits) + 1
+                                }
+                                _ => 0,
+                            };
+                            let want = (reach as u32, reads as u32);
+                            assert_eq!(
+                                rt.at(idx, s),
+                                want,
+                                "{} {} input {idx} slot {s}",
+                                chip.name,
+                                hw.name
+                            );
+                            slots_reached += usize::from(reach > 0);
+                        }
+                        multi |= slots_reached > 1;
+                    }
+                    split += usize::from(multi);
+                }
+            }
+        }
+        // Not vacuous: tables on most layers, and some whose inputs reach several slots.
+        assert!(
+            tabled >= 10 && split >= 2,
+            "{tabled} layers with a table, {split} split"
+        );
     }
 
     /// The ball network on speck2f, with its layers on `cores` (one per layer; a layer given

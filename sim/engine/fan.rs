@@ -18,8 +18,8 @@ pub(crate) enum Fan {
 
 impl Fan {
     /// The table of layer `p` with `nin` inputs; `targeted` is false where every slot
-    /// receives every spike.
-    pub fn of(p: &PLayer, nin: usize, targeted: bool) -> Fan {
+    /// receives every spike; `reach` is the layer's [`Reach`] table where it has one.
+    pub fn of(p: &PLayer, nin: usize, targeted: bool, reach: Option<&Reach>) -> Fan {
         // Grouped convolutions keep the first slot's whole-layer arithmetic, which needs
         // every slot to receive every event.
         if !targeted || matches!(p.geo, Geo::Linear { .. }) || p.grouped.is_some() {
@@ -30,9 +30,15 @@ impl Fan {
         off.push(0);
         for idx in 0..nin {
             for s in 0..p.slots.len() {
-                let mut reach = 0;
-                p.for_spans(idx, |pos, n, _| reach += p.reach(s, pos, n));
-                if reach > 0 {
+                let hit = match reach {
+                    Some(r) => r.reaches(idx, s),
+                    None => {
+                        let mut n_reached = 0;
+                        p.for_spans(idx, |pos, n, _| n_reached += p.reach(s, pos, n));
+                        n_reached > 0
+                    }
+                };
+                if hit {
                     slots.push(s as u32);
                 }
             }
@@ -63,5 +69,89 @@ impl Fan {
                 .map(|&(i, _)| (off[i as usize + 1] - off[i as usize]) as u64)
                 .sum(),
         }
+    }
+}
+
+/// Entries above which a layer gets no [`Reach`] table (16 MiB): its events' counts are
+/// then worked out from the spans as they arrive.
+const MAX_REACH_ENTRIES: usize = 1 << 21;
+
+/// Per layer: how many neurons of each slot an input event reaches and the synapse-memory
+/// words it reads there, tabulated once per engine so that a delivered event costs the
+/// slots that count it one lookup each instead of a walk over its rows.
+///
+/// A conv event's spans depend on its channel only through the weight offset (see
+/// `program::receptive_fields`), so a row of the table serves every channel of one input
+/// position; a linear event reaches every neuron of every slot, one row for all inputs.
+#[derive(Debug, Clone)]
+pub(crate) struct Reach {
+    /// Input positions with a row of their own: `h * w` (conv), 1 (linear).
+    per: usize,
+    /// `u64::MAX / per + 1` (wrapping): the row of an input in two multiplications
+    /// (Lemire's fastmod, exact for 32-bit operands) instead of a division per event.
+    magic: u64,
+    nslots: usize,
+    /// `(neurons reached, words read)` of slot `s` for inputs at position `r`, at
+    /// `[r * nslots + s]`; words read are those of the reached weights, rounded up to
+    /// whole words, plus the axon's entry (0 where nothing is reached, or without a
+    /// step model).
+    tab: Vec<(u32, u32)>,
+}
+
+impl Reach {
+    /// The table of layer `p`, for a layer of `nin` inputs whose input map has `hw`
+    /// positions per channel; `words` turns a reach in neurons into the words its weights
+    /// take (`None`: no step model). `None` for grouped convolutions (their events reach
+    /// a group of channels only) and where the table would exceed [`MAX_REACH_ENTRIES`].
+    pub fn of(
+        p: &PLayer,
+        nin: usize,
+        hw: usize,
+        words: Option<&dyn Fn(u64) -> u64>,
+    ) -> Option<Reach> {
+        if p.grouped.is_some() || nin == 0 {
+            return None;
+        }
+        let per = match p.geo {
+            Geo::Conv { .. } => hw.clamp(1, nin),
+            Geo::Linear { .. } => 1,
+        };
+        let nslots = p.slots.len();
+        if per.saturating_mul(nslots) > MAX_REACH_ENTRIES || u32::try_from(nin).is_err() {
+            return None;
+        }
+        let mut tab = Vec::with_capacity(per * nslots);
+        for idx in 0..per {
+            for s in 0..nslots {
+                let mut reach = 0;
+                p.for_spans(idx, |pos, n, _| reach += p.reach(s, pos, n));
+                let reads = match words {
+                    Some(w) if reach > 0 => w(reach as u64) + 1,
+                    _ => 0,
+                };
+                tab.push((u32::try_from(reach).ok()?, u32::try_from(reads).ok()?));
+            }
+        }
+        let magic = (u64::MAX / per as u64).wrapping_add(1);
+        Some(Reach {
+            per,
+            magic,
+            nslots,
+            tab,
+        })
+    }
+
+    /// `(neurons reached, words read)` on slot `s` of an event at input `idx`.
+    #[inline]
+    pub fn at(&self, idx: usize, s: usize) -> (u32, u32) {
+        let low = self.magic.wrapping_mul(idx as u32 as u64);
+        let row = ((u128::from(low) * self.per as u128) >> 64) as usize;
+        self.tab[row * self.nslots + s]
+    }
+
+    /// Whether an event at input `idx` reaches slot `s`.
+    #[inline]
+    pub fn reaches(&self, idx: usize, s: usize) -> bool {
+        self.at(idx, s).0 > 0
     }
 }

@@ -3,7 +3,8 @@
 //! core is charged for the synaptic operations its own neurons saw.
 
 use super::{Msg, Sim};
-use crate::engine::program::Geo;
+use crate::engine::fan::Fan;
+use crate::engine::program::{Geo, PLayer};
 use crate::engine::queue::Ps;
 use crate::engine::Mode;
 use crate::neuron::Arith;
@@ -66,6 +67,45 @@ fn add_row16(row: &mut [i32], w: &[i16], scale: impl Fn(i16) -> i32) {
 /// Neurons per block of [`add_row16`]: two SSE vectors of 16-bit weights.
 const ADD_BLOCK16: usize = 16;
 
+/// Adds one event at input `idx` of value `val` into `acc`, every neuron it reaches (the
+/// whole layer's rows, whichever slots hold them); not for grouped convolutions.
+#[inline]
+fn add_event(p: &PLayer, acc: &mut [i32], idx: usize, val: i32) {
+    let f = p.f;
+    let (pos, n, wb, rows, dpos, dw) = p.spans(idx);
+    let len = n * f;
+    // 16-bit products where they are exact: |w| <= wmax16 and |val| * wmax16 fits 16 bits,
+    // so `w * val` computed in 16 bits is the 32-bit product. A unit event (every Loihi
+    // spike) adds the 32-bit weights as they are: no product, and no widening of 16-bit
+    // ones (two instructions per four lanes without SSE4.1).
+    let small = p.wmax16 != u32::MAX
+        && u64::from(val.unsigned_abs()) * u64::from(p.wmax16) <= i16::MAX as u64;
+    if val == 1 {
+        let ws = p.span_weights();
+        for r in 0..rows {
+            let (q, w0) = ((pos + r * dpos) * f, wb - r * dw);
+            add_row(&mut acc[q..q + len], &ws[w0..w0 + len], |x| x);
+        }
+    } else if small {
+        let ws = p.span_weights16();
+        let v = val as i16;
+        for r in 0..rows {
+            let (q, w0) = ((pos + r * dpos) * f, wb - r * dw);
+            add_row16(&mut acc[q..q + len], &ws[w0..w0 + len], |x| {
+                i32::from(x.wrapping_mul(v))
+            });
+        }
+    } else {
+        let ws = p.span_weights();
+        for r in 0..rows {
+            let (q, w0) = ((pos + r * dpos) * f, wb - r * dw);
+            add_row(&mut acc[q..q + len], &ws[w0..w0 + len], |x| {
+                x.wrapping_mul(val)
+            });
+        }
+    }
+}
+
 impl Sim<'_> {
     /// Integrates a batch into the layer's accumulator (all modes but the chip rule).
     pub(super) fn serve_acc(&mut self, t: Ps, l: usize, s: usize, events: &[Msg]) {
@@ -105,6 +145,38 @@ impl Sim<'_> {
                 }
             }
         }
+        if let (Some(rt), None) = (&eng.reach[l], p.grouped) {
+            // The counts from the engine's table, then the arithmetic of the events whose
+            // first reached slot this is (see below): the same sums as the walk.
+            for &(idx, val) in walked {
+                let (reach, rd) = rt.at(idx as usize, s);
+                let mult = if counts { val.max(0) as u64 } else { 1 };
+                syn += u64::from(reach) * mult;
+                hits += u64::from(reach > 0);
+                reads += u64::from(rd);
+            }
+            match fan {
+                Fan::All if s != 0 => {}
+                Fan::All => walked
+                    .iter()
+                    .for_each(|&(i, v)| add_event(p, acc, i as usize, v)),
+                Fan::Some { .. } => {
+                    for &(idx, val) in walked {
+                        if fan
+                            .slots(idx as usize)
+                            .is_some_and(|ss| ss[0] as usize == s)
+                        {
+                            add_event(p, acc, idx as usize, val);
+                        }
+                    }
+                }
+            }
+        }
+        let walked = if eng.reach[l].is_some() && p.grouped.is_none() {
+            &[]
+        } else {
+            walked
+        };
         for &(idx, val) in walked {
             let mult = if counts { val.max(0) as u64 } else { 1 };
             let mut reach = 0usize;

@@ -132,6 +132,27 @@ fn at_rest(a: &[i32; LIF_BLOCK], u: &[i32; LIF_BLOCK], v: &[i32; LIF_BLOCK]) -> 
     (m[0] | m[1]) | (m[2] | m[3]) == 0
 }
 
+/// Neurons per group of blocks that [`lif_pass`] tests at once for rest.
+const LIF_GROUP: usize = 4 * LIF_BLOCK;
+
+/// Whether every element of `a`, `u` and `v` (each [`LIF_GROUP`] long) is zero: ORs into
+/// four lanes, so that it becomes a few vector ORs and one test.
+#[inline]
+fn group_at_rest(a: &[i32], u: &[i32], v: &[i32]) -> bool {
+    let (Ok(a), Ok(u), Ok(v)) = (
+        <&[i32; LIF_GROUP]>::try_from(a),
+        <&[i32; LIF_GROUP]>::try_from(u),
+        <&[i32; LIF_GROUP]>::try_from(v),
+    ) else {
+        return false;
+    };
+    let mut m = [0i32; 4];
+    for o in (0..LIF_GROUP).step_by(4) {
+        m = std::array::from_fn(|j| m[j] | a[o + j] | u[o + j] | v[o + j]);
+    }
+    (m[0] | m[1]) | (m[2] | m[3]) == 0
+}
+
 /// [`lif_pass`] over the neurons `base..base + a.len()` (state slices `a`, `u`, `v`;
 /// per-neuron bias `bias` where it varies): spikes to `out` with their slot, active
 /// neurons counted into `slot_active`. `ri` is the index into `runs` of the run that holds
@@ -237,19 +258,35 @@ pub(super) fn lif_pass(
     let k8 = loihi::Lif8::new(&params);
     let runs = &p.runs[..];
     let mut ri = 0usize;
-    let mut ca = acc.chunks_exact_mut(LIF_BLOCK);
-    let mut cu = u.chunks_exact_mut(LIF_BLOCK);
-    let mut cv = v.chunks_exact_mut(LIF_BLOCK);
+    let n = acc.len();
     let mut base = 0usize;
-    for ((a, uu), vv) in (&mut ca).zip(&mut cu).zip(&mut cv) {
-        let b = bias.map(|b| &b[base..base + LIF_BLOCK]);
+    while base + LIF_BLOCK <= n {
+        if skip && base.is_multiple_of(LIF_GROUP) {
+            // Most of a layer rests between its few active patches: whole groups of
+            // blocks are passed over on one test each.
+            while base + LIF_GROUP <= n
+                && group_at_rest(
+                    &acc[base..base + LIF_GROUP],
+                    &u[base..base + LIF_GROUP],
+                    &v[base..base + LIF_GROUP],
+                )
+            {
+                base += LIF_GROUP;
+            }
+            if base + LIF_BLOCK > n {
+                break;
+            }
+        }
+        let end = base + LIF_BLOCK;
+        let b = bias.map(|b| &b[base..end]);
+        let (a, uu, vv) = (&mut acc[base..end], &mut u[base..end], &mut v[base..end]);
         if let (Ok(a8), Ok(u8), Ok(v8)) = (
             <&mut [i32; LIF_BLOCK]>::try_from(&mut *a),
             <&mut [i32; LIF_BLOCK]>::try_from(&mut *uu),
             <&mut [i32; LIF_BLOCK]>::try_from(&mut *vv),
         ) {
             if skip && at_rest(a8, u8, v8) {
-                base += LIF_BLOCK;
+                base = end;
                 continue;
             }
             let b8: [i32; LIF_BLOCK] = match b {
@@ -259,19 +296,15 @@ pub(super) fn lif_pass(
             };
             if let Some((fired, active)) = loihi::lif_step8(a8, u8, v8, &b8, &k8) {
                 attribute(base, fired, active, runs, &mut ri, out, slot_active);
-                base += LIF_BLOCK;
+                base = end;
                 continue;
             }
         }
         lif_block(base, a, uu, vv, b, &params, runs, &mut ri, out, slot_active);
-        base += LIF_BLOCK;
+        base = end;
     }
     let b = bias.map(|b| &b[base..]);
-    let (a, uu, vv) = (
-        ca.into_remainder(),
-        cu.into_remainder(),
-        cv.into_remainder(),
-    );
+    let (a, uu, vv) = (&mut acc[base..], &mut u[base..], &mut v[base..]);
     lif_block(base, a, uu, vv, b, &params, runs, &mut ri, out, slot_active);
     for e in out.iter_mut() {
         let q = e.0 as usize;
