@@ -75,9 +75,10 @@ pub(crate) struct PLayer {
     /// (see [`Self::for_spans`]). Empty for linear layers, whose spans read `wt`.
     pub wspan: Vec<i32>,
     /// DynapCNN chip rule: `wt` and `wspan` as 16-bit words (the state's width), so that one
-    /// SSE vector holds eight neurons. Other arithmetics: the same where every weight fits
-    /// 16 bits (an event whose value times [`Self::wmax16`] fits too multiplies in 16 bits,
-    /// exactly, twice the lanes of 32-bit products), empty otherwise.
+    /// SSE vector holds eight neurons. Akida and the sinabs rule: the same where every
+    /// weight fits 16 bits (an event whose value times [`Self::wmax16`] fits too multiplies
+    /// in 16 bits, exactly, twice the lanes of 32-bit products), empty otherwise. Loihi:
+    /// empty (unit spikes add the 32-bit weights).
     pub wt16: Vec<i16>,
     /// See [`Self::wt16`].
     pub wspan16: Vec<i16>,
@@ -255,8 +256,9 @@ impl PLayer {
         let wspan = span_weights(&geo, &wt, wf);
         let (wt16, wspan16) = if arith == Arith::Dynapcnn {
             (narrow(hw, &wt)?, narrow(hw, &wspan)?)
-        } else if wt.iter().all(|&x| i16::try_from(x).is_ok()) {
-            // (`narrow` cannot fail here.)
+        } else if arith != Arith::Loihi && wt.iter().all(|&x| i16::try_from(x).is_ok()) {
+            // (`narrow` cannot fail here.) Not for Loihi: its events are unit spikes, which
+            // add the 32-bit weights as they are (the 16-bit tables would never be read).
             // The span table of a conv (its `wt` twin is not read there), `wt` of a linear
             // layer: what `span_weights16` hands out.
             match geo {

@@ -335,7 +335,7 @@ impl ReachSums {
 }
 
 /// What one tile of a tiled layer needs, and its output axons (summed `reach`); `cy` and
-/// `cx` are [`ConvGeo::hits`] of its rows and columns.
+/// `cx` are the non-zero [`ConvGeo::hits`] of its rows and columns, in input order.
 #[allow(clippy::too_many_arguments)]
 fn tile_need(
     l: &Loihi,
@@ -346,8 +346,7 @@ fn tile_need(
     cy: &[u32],
     cx: &[u32],
 ) -> (CoreNeed, u64) {
-    let rows = cy.iter().filter(|&&n| n > 0).count();
-    let cols = cx.iter().filter(|&&n| n > 0).count();
+    let (rows, cols) = (cy.len(), cx.len());
     let chans_in = g.groups_of(b.c0, b.c1).count() * g.cin_g;
     let axons = chans_in * rows * cols;
     let words = match l.conv_synapses {
@@ -356,8 +355,8 @@ fn tile_need(
             let bits = synapse_bits(l, layer);
             let mut words = 0;
             for (_, fg) in g.groups_of(b.c0, b.c1) {
-                for &ny in cy.iter().filter(|&&n| n > 0) {
-                    for &nx in cx.iter().filter(|&&n| n > 0) {
+                for &ny in cy {
+                    for &nx in cx {
                         let syn = ny as u64 * nx as u64 * fg as u64;
                         words += g.cin_g as u64 * block_words(l, syn, bits);
                     }
@@ -423,14 +422,18 @@ fn check_tiling(
         if b.len() > l.neurons_per_core {
             return Err("neurons_per_core");
         }
+        // Only the input rows (columns) a band reaches count, the others are dropped
+        // once here rather than filtered out for every tile.
         let cy = ybands[(k / nx) % nr].get_or_insert_with(|| {
             let mut v = Vec::new();
             g.hits(0, b.y0, b.y1, &mut v);
+            v.retain(|&n| n > 0);
             v
         });
         let cx = xbands[k % nx].get_or_insert_with(|| {
             let mut v = Vec::new();
             g.hits(1, b.x0, b.x1, &mut v);
+            v.retain(|&n| n > 0);
             v
         });
         let (need, out) = tile_need(l, layer, &g, &b, reach, cy, cx);
@@ -479,7 +482,20 @@ pub fn search_tiling(l: &Loihi, layer: &Layer, reach: Option<&[u32]>) -> Option<
     let o = layer.out_shape;
     let sums = reach.map(|r| ReachSums::of(o, r));
     let reach = sums.as_ref();
-    let ok = |t: Tiling| check_tiling(l, layer, t, reach).is_ok();
+    // Each fitting tiling's totals, kept: the widest patch of each height is checked
+    // again for its totals after the search that found it.
+    let fits = std::cell::RefCell::new(std::collections::HashMap::<Tiling, TilingStats>::new());
+    let check = |t: Tiling| {
+        if let Some(&st) = fits.borrow().get(&t) {
+            return Ok(st);
+        }
+        let r = check_tiling(l, layer, t, reach);
+        if let Ok(st) = r {
+            fits.borrow_mut().insert(t, st);
+        }
+        r
+    };
+    let ok = |t: Tiling| check(t).is_ok();
     let tile = |channels, rows, cols| Tiling {
         channels,
         rows,
@@ -496,7 +512,7 @@ pub fn search_tiling(l: &Loihi, layer: &Layer, reach: Option<&[u32]>) -> Option<
         }
         let w = largest(o.w, |w| ok(tile(c, h, w)));
         let t = tile(c, h, w);
-        let Ok(st) = check_tiling(l, layer, t, reach) else {
+        let Ok(st) = check(t) else {
             continue;
         };
         let key = (st.cores, st.axons_total, h);
