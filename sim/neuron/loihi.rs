@@ -106,7 +106,13 @@ pub const LANES8: usize = 8;
 fn trunc0_mul32(y: i32, k: i32) -> i32 {
     let s = y >> 31;
     let m = (y ^ s) - s;
-    let r = (m >> DECAY_SHIFT) * k + (((m & (DECAY_UNITY as i32 - 1)) * k) >> DECAY_SHIFT);
+    // The masks change nothing within the bounds (|y| < 2^23, so the high part is below
+    // 2^11; k <= 4096): they tell the compiler that every factor fits 16 bits, so that
+    // each product is one `pmaddwd` per four lanes, not an emulated 32-bit multiply.
+    let k = k & 0x1fff;
+    let hi = (m >> DECAY_SHIFT) & 0x7ff;
+    let lo = m & (DECAY_UNITY as i32 - 1);
+    let r = hi * k + ((lo * k) >> DECAY_SHIFT);
     (r ^ s) - s
 }
 
