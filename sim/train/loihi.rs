@@ -52,7 +52,7 @@ use rayon::prelude::*;
 
 use super::{
     bumps, check_chained, check_finite, conv_fwd, conv_window, decode, draw_shifts, mean_error_of,
-    out_of, shifted, shuffle, tap, unsupported, Adam, EpochStat, Sample, TrainConfig, TrainError,
+    out_of, shifted, shuffle, unsupported, Adam, EpochStat, Sample, TrainConfig, TrainError,
     Window,
 };
 use crate::model::{Network, Neuron, Op, Quant, Shape, Tensor};
@@ -122,14 +122,67 @@ pub struct LoihiTrainer {
     params: Vec<f32>,
     steps: usize,
     exact: bool,
+    /// Run the backward pass over every neuron, reached or not (the unit tests check that
+    /// skipping the unreached changes no bit).
+    full_reach: bool,
 }
 
 /// One sample's forward pass, kept for the backward pass: per layer, spikes and voltages
-/// (before reset) of every step, `[t][neuron]`.
+/// (before reset) of every step, `[t][neuron]`; with the fixed-point pass's and the backward
+/// pass's working buffers, reused from sample to sample.
+#[derive(Default)]
 struct Run {
     x0: Vec<f32>,
     s: Vec<Vec<f32>>,
     v: Vec<Vec<f32>>,
+    int: Vec<IntState>,
+    /// Per layer, in increasing order, the neurons some input can reach: those whose
+    /// window (a linear layer: any neuron) holds a reachable neuron below, or for the
+    /// first layer an input pixel that is set. Every other neuron receives nothing, so it
+    /// rests at every step and feeds no weight gradient: the backward pass skips it.
+    reach: Vec<Vec<u32>>,
+    mark: Vec<bool>,
+    back: Back,
+}
+
+/// One layer's fixed-point state: current and voltage, what the Dense delivers next step,
+/// this step's summed input, and the neurons that fired this step.
+#[derive(Default)]
+struct IntState {
+    u: Vec<i32>,
+    v: Vec<i32>,
+    delay: Vec<i32>,
+    acc: Vec<i32>,
+    /// A convolution's summed input position-major, `[oy][ox][f]`, before it is laid out
+    /// as `acc`.
+    acc_t: Vec<i32>,
+    spikes: Vec<u32>,
+}
+
+/// The backward pass's buffers.
+#[derive(Default)]
+struct Back {
+    gs: Vec<f32>,
+    ga: Vec<f32>,
+    below: Vec<f32>,
+    dz: Vec<f32>,
+}
+
+/// The forward pass's weights (see [`LoihiTrainer::forward_weights`]).
+struct Fwd {
+    q: Vec<f32>,
+    ints: Vec<StageInts>,
+}
+
+/// A layer's integer mantissas (in the parameters' layout) and LIF parameters with its
+/// weight exponent.
+struct StageInts {
+    m: Vec<i32>,
+    /// A convolution's mantissas filter-minor, `[c][ky][kx][f]` (empty for linear layers),
+    /// so that a spike adds each tap's filters as one contiguous run.
+    mt: Vec<i32>,
+    params: LifParams,
+    lif8: lava::Lif8,
 }
 
 impl LoihiTrainer {
@@ -256,6 +309,7 @@ impl LoihiTrainer {
             params,
             steps,
             exact: false,
+            full_reach: false,
         })
     }
 
@@ -314,23 +368,41 @@ impl LoihiTrainer {
             .collect()
     }
 
-    /// The weights the forward pass uses: fake-quantised (unquantised in exact mode).
-    fn forward_weights(&self) -> Vec<f32> {
+    /// The weights the forward pass uses: fake-quantised floats (unquantised in exact mode)
+    /// for the backward pass, and each layer's integer mantissas and exponent, with which
+    /// the fixed-point forward pass sums its inputs in integers.
+    fn forward_weights(&self) -> Fwd {
         if self.exact {
-            return self.params.clone();
+            return Fwd {
+                q: self.params.clone(),
+                ints: Vec::new(),
+            };
         }
         let mut q = self.params.clone();
+        let mut ints = Vec::with_capacity(self.stages.len());
         for (k, e) in self.exponents().into_iter().enumerate() {
             let st = &self.stages[k];
             let unit = 2f32.powi(e) / W_SCALE;
-            for (d, m) in q[st.w.0..st.w.0 + st.w.1]
-                .iter_mut()
-                .zip(self.mantissas(k, e))
-            {
+            let m = self.mantissas(k, e);
+            for (d, &m) in q[st.w.0..st.w.0 + st.w.1].iter_mut().zip(&m) {
                 *d = m as f32 * unit;
             }
+            let params = LifParams {
+                weight_exp: e,
+                ..st.lif.params
+            };
+            let mt = match st.kind {
+                Kind::Conv(_) => transpose(&m, st.output.c, st.w.1 / st.output.c),
+                Kind::Linear => Vec::new(),
+            };
+            ints.push(StageInts {
+                m,
+                mt,
+                params,
+                lif8: lava::Lif8::new(&params),
+            });
         }
-        q
+        Fwd { q, ints }
     }
 
     /// The exact mode's spike: the surrogate's integral, `F' = rho`.
@@ -345,28 +417,48 @@ impl LoihiTrainer {
             }
     }
 
-    fn forward(&self, q: &[f32], input: &[f32]) -> Run {
+    /// The forward pass of one sample into `run` (its buffers reused): the fixed-point
+    /// network, or in exact mode the smooth one.
+    fn forward(&self, w: &Fwd, input: &[f32], run: &mut Run) {
         let t_n = self.steps;
-        let x0: Vec<f32> = input.iter().map(|&v| (v != 0.0) as u8 as f32).collect();
-        let mut run = Run {
-            s: self
-                .stages
-                .iter()
-                .map(|st| vec![0f32; t_n * st.output.len()])
-                .collect(),
-            v: self
-                .stages
-                .iter()
-                .map(|st| vec![0f32; t_n * st.output.len()])
-                .collect(),
-            x0,
-        };
+        run.x0.clear();
+        run.x0
+            .extend(input.iter().map(|&v| (v != 0.0) as u8 as f32));
+        run.s.resize_with(self.stages.len(), Vec::new);
+        run.v.resize_with(self.stages.len(), Vec::new);
+        for (k, st) in self.stages.iter().enumerate() {
+            for buf in [&mut run.s[k], &mut run.v[k]] {
+                buf.clear();
+                buf.resize(t_n * st.output.len(), 0.0);
+            }
+        }
+        if self.exact {
+            self.forward_exact(&w.q, run);
+        } else {
+            self.forward_fixed(w, run);
+        }
+        // The smooth spike of a neuron at rest is not 0: in exact mode every neuron counts.
+        if self.exact || self.full_reach {
+            run.reach.resize_with(self.stages.len(), Vec::new);
+            for (r, st) in run.reach.iter_mut().zip(&self.stages) {
+                r.clear();
+                r.extend(0..st.output.len() as u32);
+            }
+        }
+    }
+
+    /// The exact mode's forward pass (floats, smooth spikes, no reset).
+    fn forward_exact(&self, q: &[f32], run: &mut Run) {
+        let t_n = self.steps;
         let mut z0 = vec![0f32; self.stages[0].output.len()];
         synapses(&self.stages[0], q, &run.x0, &mut z0);
-        let mut state: Vec<LayerState> = self
+        let mut state: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> = self
             .stages
             .iter()
-            .map(|st| LayerState::new(st.output.len()))
+            .map(|st| {
+                let n = st.output.len();
+                (vec![0.0; n], vec![0.0; n], vec![0.0; n])
+            })
             .collect();
         let mut z = Vec::new();
         for t in 0..t_n {
@@ -380,47 +472,136 @@ impl LoihiTrainer {
                     synapses(st, q, x, &mut z);
                 }
                 let zt = if k == 0 { &z0 } else { &z };
-                let LayerState {
-                    u,
-                    r,
-                    ui,
-                    vi,
-                    delay,
-                } = &mut state[k];
+                let (u, r, delay) = &mut state[k];
                 let lif = &st.lif;
                 let (vs, ss) = (&mut run.v[k][t * n..(t + 1) * n], &mut run.s[k][t * n..]);
                 for i in 0..n {
                     let a = std::mem::replace(&mut delay[i], zt[i]);
-                    if self.exact {
-                        u[i] = lif.bu * u[i] + a;
-                        let v = lif.bv * r[i] + u[i];
-                        vs[i] = v;
-                        ss[i] = Self::smooth_spike(lif, v);
-                        r[i] = v;
-                        continue;
-                    }
-                    // A neuron at rest with no input stays at rest (most of a layer, away
-                    // from the ball): nothing to compute, its zeros are already stored.
-                    if a == 0.0 && ui[i] == 0 && vi[i] == 0 {
-                        continue;
-                    }
-                    // Fixed point, as lava-dl's forward pass and the chip: `a` holds exact
-                    // multiples of the mantissa unit, and `floor(64 a)` is the summed
-                    // mantissas shifted by the weight exponent (an arithmetic shift).
-                    let a = floor_i64(a * W_SCALE);
-                    let v_old = vi[i];
-                    let fired = lava::lif_step(&mut ui[i], &mut vi[i], a, &lif.params);
-                    let v = if fired {
-                        before_reset(ui[i], v_old, &lif.params)
-                    } else {
-                        vi[i]
-                    };
-                    vs[i] = v as f32 / S_SCALE;
-                    ss[i] = fired as u8 as f32;
+                    u[i] = lif.bu * u[i] + a;
+                    let v = lif.bv * r[i] + u[i];
+                    vs[i] = v;
+                    ss[i] = Self::smooth_spike(lif, v);
+                    r[i] = v;
                 }
             }
         }
-        run
+    }
+
+    /// The fixed-point forward pass, as lava-dl's and the chip's: each step's input is the
+    /// sum of the integer mantissas of the weights the spikes below reach (the float weights
+    /// are exact multiples of the mantissa unit, so this is the float sum times `64 / 2^e`
+    /// exactly), and the neurons run Lava's bit-accurate LIF, eight at a time in 32-bit
+    /// lanes ([`lava::lif_step8`], exactly [`lava::lif_step`] lane by lane; one lane at a
+    /// time where the 32-bit bounds fail). Only the spikes of each step are visited, and
+    /// blocks of eight neurons at rest with no input are skipped (their zeros are stored).
+    fn forward_fixed(&self, w: &Fwd, run: &mut Run) {
+        let t_n = self.steps;
+        let stages = self.stages.len();
+        let Run {
+            x0,
+            s: rs,
+            v: rv,
+            int,
+            reach,
+            mark,
+            ..
+        } = run;
+        int.resize_with(stages, IntState::default);
+        for (k, st) in self.stages.iter().enumerate() {
+            let n = st.output.len();
+            let l = &mut int[k];
+            for buf in [&mut l.u, &mut l.v, &mut l.delay, &mut l.acc] {
+                buf.clear();
+                buf.resize(n, 0);
+            }
+            l.spikes.clear();
+        }
+        // The input is the same at every step: its sum once.
+        let mut x_list: Vec<u32> = Vec::new();
+        x_list.extend(
+            x0.iter()
+                .enumerate()
+                .filter(|(_, &v)| v != 0.0)
+                .map(|(i, _)| i as u32),
+        );
+        reach.resize_with(stages, Vec::new);
+        for k in 0..stages {
+            let (lower, upper) = reach.split_at_mut(k);
+            let from = if k == 0 { &x_list } else { &lower[k - 1] };
+            reachable(&self.stages[k], from, mark, &mut upper[0]);
+        }
+        let mut z0 = std::mem::take(&mut int[0].acc);
+        {
+            let l0 = &mut int[0];
+            scatter(&self.stages[0], &w.ints[0], &x_list, &mut z0, &mut l0.acc_t);
+        }
+        for t in 0..t_n {
+            for k in 0..stages {
+                let st = &self.stages[k];
+                let n = st.output.len();
+                let (lower, upper) = int.split_at_mut(k);
+                let l = &mut upper[0];
+                if k > 0 {
+                    scatter(
+                        st,
+                        &w.ints[k],
+                        &lower[k - 1].spikes,
+                        &mut l.acc,
+                        &mut l.acc_t,
+                    );
+                }
+                let z: &[i32] = if k == 0 { &z0 } else { &l.acc };
+                let iw = &w.ints[k];
+                let vs = &mut rv[k][t * n..(t + 1) * n];
+                let ss = &mut rs[k][t * n..(t + 1) * n];
+                l.spikes.clear();
+                let blocks = n / lava::LANES8;
+                for b in 0..blocks {
+                    let r = b * lava::LANES8..(b + 1) * lava::LANES8;
+                    let mut a: [i32; lava::LANES8] = l.delay[r.clone()].try_into().unwrap();
+                    l.delay[r.clone()].copy_from_slice(&z[r.clone()]);
+                    let u: &mut [i32; lava::LANES8] = (&mut l.u[r.clone()]).try_into().unwrap();
+                    let v: &mut [i32; lava::LANES8] = (&mut l.v[r.clone()]).try_into().unwrap();
+                    let mut any = 0;
+                    for j in 0..lava::LANES8 {
+                        any |= a[j] | u[j] | v[j];
+                    }
+                    if any == 0 {
+                        continue; // at rest, and stays there
+                    }
+                    let v_old = *v;
+                    let Some((fired, _)) =
+                        lava::lif_step8(&mut a, u, v, &[0; lava::LANES8], &iw.lif8)
+                    else {
+                        for (j, &aj) in a.iter().enumerate() {
+                            let i = r.start + j;
+                            if let Some(f) = lif_one(&mut l.u[i], &mut l.v[i], aj, &iw.params) {
+                                record(vs, ss, &mut l.spikes, i, f);
+                            }
+                        }
+                        continue;
+                    };
+                    let vb: &mut [f32; lava::LANES8] = (&mut vs[r.clone()]).try_into().unwrap();
+                    for j in 0..lava::LANES8 {
+                        vb[j] = v[j] as f32 * (1.0 / S_SCALE);
+                    }
+                    let mut f = fired;
+                    while f != 0 {
+                        let j = f.trailing_zeros() as usize;
+                        f &= f - 1;
+                        let before = before_reset(u[j], v_old[j], &iw.params);
+                        record(vs, ss, &mut l.spikes, r.start + j, (true, before));
+                    }
+                }
+                for (i, &zi) in z.iter().enumerate().skip(blocks * lava::LANES8) {
+                    let a = std::mem::replace(&mut l.delay[i], zi);
+                    if let Some(f) = lif_one(&mut l.u[i], &mut l.v[i], a, &iw.params) {
+                        record(vs, ss, &mut l.spikes, i, f);
+                    }
+                }
+            }
+        }
+        int[0].acc = z0;
     }
 
     /// Readout spike counts (summed over the steps) of the forward pass.
@@ -439,30 +620,62 @@ impl LoihiTrainer {
     /// The readout's spike counts of the float network (weights fake-quantised) for one
     /// input.
     pub fn predict(&self, input: &[f32]) -> Vec<f32> {
-        let q = self.forward_weights();
-        self.counts(&self.forward(&q, input))
+        let w = self.forward_weights();
+        with_run(|run| {
+            self.forward(&w, input, run);
+            self.counts(run)
+        })
     }
 
     /// Mean pixel error of the float network over `samples` (0 for none).
     pub fn mean_error_px(&self, samples: &[Sample]) -> f64 {
-        let q = self.forward_weights();
-        mean_error_of(samples, |s| self.counts(&self.forward(&q, &s.input)))
+        let w = self.forward_weights();
+        mean_error_of(samples, |s| {
+            with_run(|run| {
+                self.forward(&w, &s.input, run);
+                self.counts(run)
+            })
+        })
     }
 
     /// One sample's loss (MSE of the spike counts against the target bumps) and its
     /// gradient with respect to [`Self::params`].
     pub fn gradient(&self, s: &Sample, cfg: &TrainConfig) -> (f64, Vec<f32>) {
-        let q = self.forward_weights();
+        let w = self.forward_weights();
         let mut g = vec![0f32; self.params.len()];
-        let loss = self.accumulate(&q, s, cfg, &mut g);
+        let loss = with_run(|run| self.accumulate(&w, s, cfg, &mut g, run));
+        self.to_param_layout(&mut g);
         (loss, g)
     }
 
-    /// Adds one sample's gradient to `grad`; returns its loss.
-    fn accumulate(&self, q: &[f32], s: &Sample, cfg: &TrainConfig, grad: &mut [f32]) -> f64 {
-        let run = self.forward(q, &s.input);
+    /// A gradient summed by [`Self::accumulate`] (convolution weights filter-minor) laid
+    /// out as the parameters.
+    fn to_param_layout(&self, g: &mut [f32]) {
+        for st in &self.stages {
+            if let Kind::Conv(_) = st.kind {
+                let seg = &mut g[st.w.0..st.w.0 + st.w.1];
+                let oc = st.output.c;
+                let t = transpose(seg, st.w.1 / oc, oc);
+                seg.copy_from_slice(&t);
+            }
+        }
+    }
+
+    /// Adds one sample's gradient to `grad` (a convolution's weights filter-minor, `[c][ky]
+    /// [kx][f]`, so that each tap's filters are one contiguous run: see
+    /// [`Self::to_param_layout`]); returns its loss. `run` holds the buffers.
+    fn accumulate(
+        &self,
+        w: &Fwd,
+        s: &Sample,
+        cfg: &TrainConfig,
+        grad: &mut [f32],
+        run: &mut Run,
+    ) -> f64 {
+        self.forward(w, &s.input, run);
+        let q = &w.q;
         let t_n = self.steps;
-        let counts = self.counts(&run);
+        let counts = self.counts(run);
         let target = bumps(counts.len(), s.target, cfg);
         let n_out = counts.len() as f32;
         let mut loss = 0f64;
@@ -474,57 +687,82 @@ impl LoihiTrainer {
                 2.0 * (c - y) / n_out
             })
             .collect();
-        // dL/ds of the layer being worked on, [t][neuron].
-        let mut gs: Vec<f32> = (0..t_n).flat_map(|_| gc.iter().copied()).collect();
+        let Back { gs, ga, below, dz } = &mut run.back;
+        // Neuron-major buffers, `[neuron][t]`: dL/ds of the layer being worked on (the
+        // readout's is the same at every step), then dL/da.
+        gs.clear();
+        gs.extend(gc.iter().flat_map(|&g| std::iter::repeat_n(g, t_n)));
         for k in (0..self.stages.len()).rev() {
             let st = &self.stages[k];
             let n = st.output.len();
             let lif = st.lif;
             let tau = SURROGATE_TAU * lif.theta;
             let peak = SURROGATE_SCALE / (2.0 * tau);
-            // Backwards in time through the spike and both integrators.
-            let mut ga = vec![0f32; t_n * n];
-            let (mut gv_next, mut gu_next) = (vec![0f32; n], vec![0f32; n]);
-            for t in (0..t_n).rev() {
-                let v = &run.v[k][t * n..(t + 1) * n];
-                let g = &gs[t * n..(t + 1) * n];
-                let out = &mut ga[t * n..(t + 1) * n];
-                for i in 0..n {
-                    let rho = peak * (-(v[i] - lif.theta).abs() / tau).exp();
-                    let gv = g[i] * rho + lif.bv * gv_next[i];
-                    let gu = gv + lif.bu * gu_next[i];
-                    out[i] = gu;
-                    gv_next[i] = gv;
-                    gu_next[i] = gu;
+            // The surrogate at v = 0, where every neuron at rest sits: computed once.
+            let rho_rest = peak * (-(0f32 - lif.theta).abs() / tau).exp();
+            // Backwards in time through the spike and both integrators, neuron by neuron
+            // (only those some input reaches: the others feed no gradient).
+            ga.clear();
+            ga.resize(t_n * n, 0.0);
+            let v = &run.v[k];
+            for &i in &run.reach[k] {
+                let i = i as usize;
+                let (mut gv_next, mut gu_next) = (0f32, 0f32);
+                for t in (0..t_n).rev() {
+                    let v = v[t * n + i];
+                    let rho = if v == 0.0 {
+                        rho_rest
+                    } else {
+                        peak * (-(v - lif.theta).abs() / tau).exp()
+                    };
+                    let gv = gs[i * t_n + t] * rho + lif.bv * gv_next;
+                    let gu = gv + lif.bu * gu_next;
+                    ga[i * t_n + t] = gu;
+                    gv_next = gv;
+                    gu_next = gu;
                 }
             }
             // z[t] reaches the neuron as a[t + 1]: dL/dz[t] = ga[t + 1], z of the last
             // step reaches nothing.
             let gw = &mut grad[st.w.0..st.w.0 + st.w.1];
-            let w = &q[st.w.0..st.w.0 + st.w.1];
+            let wk = &q[st.w.0..st.w.0 + st.w.1];
             let ni = st.input.len();
             if k == 0 {
                 // A constant input: one pass with the summed dL/dz.
-                let mut dz = vec![0f32; n];
+                dz.clear();
+                dz.resize(n, 0.0);
                 for t in 0..t_n - 1 {
-                    for (a, b) in dz.iter_mut().zip(&ga[(t + 1) * n..(t + 2) * n]) {
-                        *a += b;
+                    for i in 0..n {
+                        dz[grad_order(st, i)] += ga[i * t_n + t + 1];
                     }
                 }
-                weight_grad(st, &run.x0, &dz, gw);
+                weight_grad(st, &run.x0, dz, gw);
                 break;
             }
-            let mut below = vec![0f32; t_n * ni];
+            // dL/dz of every step but the last, step-major (a convolution's position-major
+            // within a step, as its weight gradient reads it).
+            dz.clear();
+            dz.resize((t_n - 1) * n, 0.0);
+            for i in 0..n {
+                let o = grad_order(st, i);
+                for t in 0..t_n - 1 {
+                    dz[t * n + o] = ga[i * t_n + t + 1];
+                }
+            }
+            let mut live = vec![false; t_n];
             for t in 0..t_n - 1 {
-                let dz = &ga[(t + 1) * n..(t + 2) * n];
-                if dz.iter().all(|&v| v == 0.0) {
+                let dzt = &dz[t * n..(t + 1) * n];
+                if dzt.iter().all(|&v| v == 0.0) {
                     continue;
                 }
+                live[t] = true;
                 let x = &run.s[k - 1][t * ni..(t + 1) * ni];
-                weight_grad(st, x, dz, gw);
-                input_grad(st, w, dz, &mut below[t * ni..(t + 1) * ni]);
+                weight_grad(st, x, dzt, gw);
             }
-            gs = below;
+            below.clear();
+            below.resize(t_n * ni, 0.0);
+            input_grad(st, wk, ga, dz, &live, &run.reach[k - 1], t_n, below);
+            std::mem::swap(gs, below);
         }
         loss / n_out as f64
     }
@@ -560,19 +798,22 @@ impl LoihiTrainer {
             let (mut loss_sum, mut batches) = (0f64, 0usize);
             for chunk in order.chunks(cfg.batch) {
                 let shifts = draw_shifts(chunk, train, input, cfg.shift_px, &mut rng);
-                let q = self.forward_weights();
+                let w = self.forward_weights();
                 let parts: Vec<(f64, Vec<f32>)> = chunk
                     .par_chunks(SUB_BATCH)
                     .zip(shifts.par_chunks(SUB_BATCH))
                     .map(|(idx, sh)| {
                         let mut g = vec![0f32; self.params.len()];
                         let mut loss = 0f64;
-                        for (&i, &d) in idx.iter().zip(sh) {
-                            loss += match shifted(&train[i], input, d) {
-                                Some(s) => self.accumulate(&q, &s, cfg, &mut g),
-                                None => self.accumulate(&q, &train[i], cfg, &mut g),
-                            };
-                        }
+                        with_run(|run| {
+                            for (&i, &d) in idx.iter().zip(sh) {
+                                loss += match shifted(&train[i], input, d) {
+                                    Some(s) => self.accumulate(&w, &s, cfg, &mut g, run),
+                                    None => self.accumulate(&w, &train[i], cfg, &mut g, run),
+                                };
+                            }
+                        });
+                        self.to_param_layout(&mut g);
                         (loss, g)
                     })
                     .collect();
@@ -649,11 +890,14 @@ impl LoihiTrainer {
     /// Samples whose answer (first maximum of each population) differs between the float
     /// network (weights fake-quantised) and `int`: what the fixed point's roundings cost.
     pub fn changed_answers(&self, int: &Quantised, samples: &[Sample]) -> usize {
-        let q = self.forward_weights();
+        let w = self.forward_weights();
         samples
             .par_iter()
             .map(|s| {
-                let float = self.counts(&self.forward(&q, &s.input));
+                let float = with_run(|run| {
+                    self.forward(&w, &s.input, run);
+                    self.counts(run)
+                });
                 let c: Vec<f32> = int.counts(&s.input).iter().map(|&v| v as f32).collect();
                 usize::from(decode(&float) != decode(&c))
             })
@@ -661,36 +905,101 @@ impl LoihiTrainer {
     }
 }
 
-/// One layer's state in the forward pass.
-struct LayerState {
-    /// Exact mode: u and v (never reset).
-    u: Vec<f32>,
-    r: Vec<f32>,
-    /// Fixed point: u and v as Lava holds them.
-    ui: Vec<i32>,
-    vi: Vec<i32>,
-    /// What the Dense delivers next step.
-    delay: Vec<f32>,
+thread_local! {
+    /// Each worker thread's forward and backward buffers (their contents never outlive a
+    /// sample, so the results do not depend on which thread ran which sample).
+    static RUN: std::cell::RefCell<Run> = std::cell::RefCell::new(Run::default());
 }
 
-impl LayerState {
-    fn new(n: usize) -> LayerState {
-        LayerState {
-            u: vec![0.0; n],
-            r: vec![0.0; n],
-            ui: vec![0; n],
-            vi: vec![0; n],
-            delay: vec![0.0; n],
-        }
+/// Runs `f` with this thread's buffers.
+fn with_run<R>(f: impl FnOnce(&mut Run) -> R) -> R {
+    RUN.with(|r| f(&mut r.borrow_mut()))
+}
+
+/// One neuron's bit-accurate step from the raw summed input `a` (before the weight
+/// exponent): `None` at rest with no input (it stays at rest, as the engine skips it),
+/// else whether it fired and its voltage before the reset.
+#[inline]
+fn lif_one(u: &mut i32, v: &mut i32, a: i32, p: &LifParams) -> Option<(bool, i32)> {
+    if a == 0 && *u == 0 && *v == 0 {
+        return None;
+    }
+    let v_old = *v;
+    let fired = lava::lif_step(u, v, lava::weight_exp_shift(a as i64, p.weight_exp), p);
+    Some((
+        fired,
+        if fired {
+            before_reset(*u, v_old, p)
+        } else {
+            *v
+        },
+    ))
+}
+
+/// Stores neuron `i`'s step: its voltage, and its spike (in the layer's list too).
+#[inline]
+fn record(
+    vs: &mut [f32],
+    ss: &mut [f32],
+    spikes: &mut Vec<u32>,
+    i: usize,
+    (fired, v): (bool, i32),
+) {
+    vs[i] = v as f32 / S_SCALE;
+    if fired {
+        ss[i] = 1.0;
+        spikes.push(i as u32);
     }
 }
 
-/// `floor(x)` as an integer, without a call to libm's `floorf` (baseline x86-64 has no
-/// rounding instruction); `x` is well inside the `i64` range.
-#[inline]
-fn floor_i64(x: f32) -> i64 {
-    let i = x as i64;
-    i - i64::from((i as f32) > x)
+/// `acc = W x` in integer mantissas for binary `x` given as the list of its ones; a
+/// convolution sums into `acc_t` position-major (each tap's filters one contiguous run),
+/// then lays it out as `acc` (the sums are integers: the order does not matter).
+fn scatter(st: &Stage, w: &StageInts, ones: &[u32], acc: &mut [i32], acc_t: &mut Vec<i32>) {
+    match st.kind {
+        Kind::Linear => {
+            acc.fill(0);
+            let n = acc.len();
+            for &j in ones {
+                let j = j as usize;
+                for (a, &b) in acc.iter_mut().zip(&w.m[j * n..(j + 1) * n]) {
+                    *a += b;
+                }
+            }
+        }
+        Kind::Conv(g) => {
+            let (i, o, k, s, p) = (g.i, g.o, g.k, g.s, g.p);
+            let plane = o.h * o.w;
+            let oc = o.c;
+            acc_t.clear();
+            acc_t.resize(acc.len(), 0);
+            for &j in ones {
+                let j = j as usize;
+                let (c, iy, ix) = (j / (i.h * i.w), j / i.w % i.h, j % i.w);
+                for ky in 0..k[0] {
+                    let Some(oy) = out_of(iy, ky, s[0], p[0], o.h) else {
+                        continue;
+                    };
+                    for kx in 0..k[1] {
+                        let Some(ox) = out_of(ix, kx, s[1], p[1], o.w) else {
+                            continue;
+                        };
+                        let at = oy * o.w + ox;
+                        let wi = (c * k[0] + ky) * k[1] + kx;
+                        let dst = &mut acc_t[at * oc..(at + 1) * oc];
+                        for (a, &b) in dst.iter_mut().zip(&w.mt[wi * oc..(wi + 1) * oc]) {
+                            *a += b;
+                        }
+                    }
+                }
+            }
+            for (at, row) in acc_t.chunks_exact(oc).enumerate() {
+                for (f, &v) in row.iter().enumerate() {
+                    acc[f * plane + at] = v;
+                }
+            }
+        }
+    }
 }
 
 /// `a . b` in eight fixed lanes (vectorised; the same sum for any thread count).
@@ -738,7 +1047,22 @@ fn synapses(st: &Stage, q: &[f32], x: &[f32], z: &mut [f32]) {
     }
 }
 
-/// `gw += dz (x) x` (x sparse).
+/// Where neuron `i` of `st` sits in a step of the weight gradient's `dz`: a
+/// convolution's position-major (`[oy][ox][f]`), a linear layer's as it is.
+#[inline]
+fn grad_order(st: &Stage, i: usize) -> usize {
+    match st.kind {
+        Kind::Linear => i,
+        Kind::Conv(g) => {
+            let plane = g.o.h * g.o.w;
+            (i % plane) * g.o.c + i / plane
+        }
+    }
+}
+
+/// `gw += dz (x) x` (x sparse; `dz` in [`grad_order`], a convolution's `gw` filter-minor).
+/// Each weight sums its terms in the order of the dense product (input neuron, then kernel
+/// row, then column).
 fn weight_grad(st: &Stage, x: &[f32], dz: &[f32], gw: &mut [f32]) {
     match st.kind {
         Kind::Linear => {
@@ -753,7 +1077,7 @@ fn weight_grad(st: &Stage, x: &[f32], dz: &[f32], gw: &mut [f32]) {
         }
         Kind::Conv(g) => {
             let (i, o, k, s, p) = (g.i, g.o, g.k, g.s, g.p);
-            let plane = o.h * o.w;
+            let oc = o.c;
             for c in 0..i.c {
                 for iy in 0..i.h {
                     for ix in 0..i.w {
@@ -771,9 +1095,11 @@ fn weight_grad(st: &Stage, x: &[f32], dz: &[f32], gw: &mut [f32]) {
                                 };
                                 let at = oy * o.w + ox;
                                 let wi = (c * k[0] + ky) * k[1] + kx;
-                                let per_f = i.c * k[0] * k[1];
-                                for f in 0..o.c {
-                                    gw[f * per_f + wi] += xv * dz[f * plane + at];
+                                for (a, &b) in gw[wi * oc..(wi + 1) * oc]
+                                    .iter_mut()
+                                    .zip(&dz[at * oc..(at + 1) * oc])
+                                {
+                                    *a += xv * b;
                                 }
                             }
                         }
@@ -784,55 +1110,119 @@ fn weight_grad(st: &Stage, x: &[f32], dz: &[f32], gw: &mut [f32]) {
     }
 }
 
-/// `dx += W^T dz` (dense: every neuron below has a surrogate gradient).
-fn input_grad(st: &Stage, w: &[f32], dz: &[f32], dx: &mut [f32]) {
+/// `dx = W^T dz` at every step `t` where `live[t]` (the others stay 0), at the neurons
+/// below listed in `at` (the others reach nothing that needs their gradient); `ga` is
+/// dL/da neuron-major (`dz[t]` is `ga[t + 1]`), `dz` the same step-major, `dx` is
+/// neuron-major. Each value sums its terms in the order of the dense product (filter,
+/// then kernel row, then column; a linear layer's [`dot`]).
+#[allow(clippy::too_many_arguments)]
+fn input_grad(
+    st: &Stage,
+    w: &[f32],
+    ga: &[f32],
+    dz: &[f32],
+    live: &[bool],
+    at: &[u32],
+    t_n: usize,
+    dx: &mut [f32],
+) {
+    let n = st.output.len();
     match st.kind {
         Kind::Linear => {
-            let n = dz.len();
-            for (j, d) in dx.iter_mut().enumerate() {
-                *d += dot(&w[j * n..(j + 1) * n], dz);
+            for &j in at {
+                let j = j as usize;
+                let row = &w[j * n..(j + 1) * n];
+                for t in 0..t_n - 1 {
+                    if live[t] {
+                        dx[j * t_n + t] = 0.0 + dot(row, &dz[t * n..(t + 1) * n]);
+                    }
+                }
             }
         }
         Kind::Conv(g) => {
             let (i, o, k, s, p) = (g.i, g.o, g.k, g.s, g.p);
-            for f in 0..o.c {
-                for c in 0..i.c {
-                    for ky in 0..k[0] {
-                        for kx in 0..k[1] {
-                            let wv = w[((f * i.c + c) * k[0] + ky) * k[1] + kx];
-                            if wv == 0.0 {
-                                continue;
-                            }
-                            for oy in 0..o.h {
-                                let Some(iy) = tap(oy, s[0], p[0], ky, i.h) else {
-                                    continue;
-                                };
-                                let grow = &dz[(f * o.h + oy) * o.w..][..o.w];
-                                let drow = &mut dx[(c * i.h + iy) * i.w..][..i.w];
-                                if s[1] == 1 {
-                                    // ix = ox + kx - p: one contiguous run.
-                                    let lo = p[1].saturating_sub(kx);
-                                    let hi = o.w.min((i.w + p[1]).saturating_sub(kx));
-                                    if lo < hi {
-                                        let at = lo + kx - p[1];
-                                        for (d, &gv) in
-                                            drow[at..at + hi - lo].iter_mut().zip(&grow[lo..hi])
-                                        {
-                                            *d += wv * gv;
-                                        }
-                                    }
-                                } else {
-                                    for (ox, &gv) in grow.iter().enumerate() {
-                                        if let Some(ix) = tap(ox, s[1], p[1], kx, i.w) {
-                                            drow[ix] += wv * gv;
-                                        }
-                                    }
-                                }
-                            }
+            let plane = o.h * o.w;
+            let per_f = i.c * k[0] * k[1];
+            let mut taps: Vec<(usize, usize)> = Vec::with_capacity(k[0] * k[1]);
+            let mut sums = vec![0f32; t_n - 1];
+            for &j in at {
+                let j = j as usize;
+                let (c, iy, ix) = (j / (i.h * i.w), j / i.w % i.h, j % i.w);
+                // (weight offset within a filter, output position) of each tap.
+                taps.clear();
+                for ky in 0..k[0] {
+                    let Some(oy) = out_of(iy, ky, s[0], p[0], o.h) else {
+                        continue;
+                    };
+                    for kx in 0..k[1] {
+                        if let Some(ox) = out_of(ix, kx, s[1], p[1], o.w) {
+                            taps.push(((c * k[0] + ky) * k[1] + kx, oy * o.w + ox));
+                        }
+                    }
+                }
+                sums.fill(0.0);
+                for f in 0..o.c {
+                    for &(wi, out) in &taps {
+                        let wv = w[f * per_f + wi];
+                        if wv == 0.0 {
+                            continue;
+                        }
+                        let row = &ga[(f * plane + out) * t_n + 1..][..t_n - 1];
+                        for (a, &b) in sums.iter_mut().zip(row) {
+                            *a += wv * b;
+                        }
+                    }
+                }
+                for t in 0..t_n - 1 {
+                    if live[t] {
+                        dx[j * t_n + t] = sums[t];
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The neurons of `st` that the neurons (or input pixels) `from` below reach, in
+/// increasing order, into `out`; `mark` is scratch, left all false.
+fn reachable(st: &Stage, from: &[u32], mark: &mut Vec<bool>, out: &mut Vec<u32>) {
+    let n = st.output.len();
+    out.clear();
+    match st.kind {
+        Kind::Linear => {
+            if !from.is_empty() {
+                out.extend(0..n as u32);
+            }
+        }
+        Kind::Conv(g) => {
+            let (i, o, k, s, p) = (g.i, g.o, g.k, g.s, g.p);
+            mark.clear();
+            mark.resize(o.h * o.w, false);
+            for &j in from {
+                let j = j as usize;
+                let (iy, ix) = (j / i.w % i.h, j % i.w);
+                for ky in 0..k[0] {
+                    let Some(oy) = out_of(iy, ky, s[0], p[0], o.h) else {
+                        continue;
+                    };
+                    for kx in 0..k[1] {
+                        if let Some(ox) = out_of(ix, kx, s[1], p[1], o.w) {
+                            mark[oy * o.w + ox] = true;
                         }
                     }
                 }
             }
+            // A position reached is reached in every filter.
+            let plane = o.h * o.w;
+            for f in 0..o.c {
+                out.extend(
+                    mark.iter()
+                        .enumerate()
+                        .filter(|(_, &m)| m)
+                        .map(|(at, _)| (f * plane + at) as u32),
+                );
+            }
+            mark.fill(false);
         }
     }
 }
@@ -1009,6 +1399,93 @@ impl IntLayer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn ball() -> (LoihiTrainer, Vec<Sample>) {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let net = crate::model::load(&root.join("models/ball-loihi2-trained.toml")).unwrap();
+        // Ball-like blobs with scattered noise pixels, some near the border.
+        let mut x = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move |n: usize| {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x % n as u64) as usize
+        };
+        let samples = (0..6)
+            .map(|i| {
+                let (cx, cy) = (4 + next(56), 4 + next(56));
+                let mut input = vec![0f32; 64 * 64];
+                for _ in 0..60 + 20 * i {
+                    let (x, y) = (cx + next(9) - 4, cy + next(9) - 4);
+                    input[y.min(63) * 64 + x.min(63)] = 1.0;
+                }
+                for _ in 0..10 {
+                    input[next(4096)] = 1.0;
+                }
+                Sample {
+                    input,
+                    target: [cx as f32, cy as f32],
+                }
+            })
+            .collect();
+        (LoihiTrainer::new(&net, 20).unwrap(), samples)
+    }
+
+    #[test]
+    fn the_trainers_fixed_point_pass_spikes_as_the_integer_network() {
+        let (t, samples) = ball();
+        let w = t.forward_weights();
+        let int = t.quantise().unwrap();
+        let mut run = Run::default();
+        let mut spikes = 0;
+        for s in &samples {
+            t.forward(&w, &s.input, &mut run);
+            let want = int.spikes(&s.input);
+            for (k, want) in want.iter().enumerate() {
+                let got: Vec<u8> = run.s[k].iter().map(|&v| v as u8).collect();
+                assert_eq!(&got, want, "layer {k}");
+                spikes += got.iter().map(|&v| v as usize).sum::<usize>();
+                // Every neuron that fires or holds a voltage is one the input reaches.
+                let n = t.stages[k].output.len();
+                let mut reached = vec![false; n];
+                for &i in &run.reach[k] {
+                    reached[i as usize] = true;
+                }
+                for (i, (&v, &sp)) in run.v[k].iter().zip(&run.s[k]).enumerate() {
+                    assert!(reached[i % n] || (v == 0.0 && sp == 0.0), "layer {k}");
+                }
+            }
+        }
+        assert!(spikes > 500, "{spikes} spikes");
+    }
+
+    #[test]
+    fn skipping_unreached_neurons_changes_no_bit_of_the_gradient() {
+        let (mut t, samples) = ball();
+        let cfg = TrainConfig::default();
+        for s in &samples {
+            let (loss, g) = t.gradient(s, &cfg);
+            t.full_reach = true;
+            let (loss_full, g_full) = t.gradient(s, &cfg);
+            t.full_reach = false;
+            assert_eq!(loss.to_bits(), loss_full.to_bits());
+            for st in &t.stages {
+                let seg = &g[st.w.0..st.w.0 + st.w.1];
+                assert!(seg.iter().any(|v| *v != 0.0), "no gradient in {}", st.name);
+            }
+            for (i, (a, b)) in g.iter().zip(&g_full).enumerate() {
+                assert_eq!(a.to_bits(), b.to_bits(), "parameter {i}: {a} vs {b}");
+            }
+        }
+        let mut run = Run::default();
+        t.forward(&t.forward_weights(), &samples[0].input, &mut run);
+        let reached: usize = run.reach.iter().map(Vec::len).sum();
+        let all: usize = t.stages.iter().map(|st| st.output.len()).sum();
+        assert!(
+            reached < all,
+            "every neuron reached: the test checks nothing"
+        );
+    }
 
     #[test]
     fn transpose_twice_is_the_identity() {
