@@ -240,9 +240,11 @@ mod tests {
             lenient,
             stats: Default::default(),
         };
-        let (mut out, mut at, mut err) = (Vec::new(), 0, None);
+        let (mut out, mut at, mut end, mut err) = (Vec::new(), 0, 0, None);
         while at < bytes.len() {
-            let end = (at + chunk).min(bytes.len());
+            // As the reader does: the undecoded tail stays, and the next read appends `chunk`
+            // bytes to it (a window shorter than a record would otherwise come back forever).
+            end = (end.max(at) + chunk).min(bytes.len());
             let eof = end == bytes.len();
             match d.decode(&bytes[at..end], 300 + at as u64, eof, &mut ctx, &mut out) {
                 Ok(0) if eof => break,
