@@ -383,6 +383,10 @@ pub struct Engine {
     /// Chip rule: whether a slot's output for a whole batch may be queued as one batch per
     /// destination (see [`coalescible`]).
     coalesce: bool,
+    /// Layer-by-layer dataflow: count each batch once for all the slots of its consumer
+    /// layer as it is sent (`Sim::tallies`) instead of once per slot as served. Always on;
+    /// the tests switch it off to check the two give the same report.
+    tally: bool,
     cores: Vec<usize>,
     model_seed: Option<u64>,
     /// How the network's output is read (x / y or class).
@@ -775,6 +779,7 @@ impl Engine {
             step_terms,
             parallel_update,
             coalesce,
+            tally: true,
             cores,
             model_seed: net.seed,
             readout: net.readout,
@@ -1106,5 +1111,60 @@ mod tests {
         // conv1 -> conv2 (cores 0 -> 2) and fc1 -> fc2 (1 -> 5) both cross node 1's east link.
         assert!(!speck_ball(&[&[0], &[2], &[1], &[5]], &opts).coalesce);
         assert!(speck_ball(&[&[0], &[2], &[1], &[4]], &opts).coalesce);
+    }
+
+    /// Batches tallied as they are sent (one count for every slot of the consumer layer,
+    /// only slot 0 receiving the events) give the same report, to the picosecond, and the
+    /// same states as each slot counting its own copy as it is served: on the mapper's
+    /// Akida layouts of DS-CNN and VWW (grouped and dense layers over several NPs of whole
+    /// channels), and on a sinabs-rule layout whose slots cut a layer's channels
+    /// mid-position (the walk per slot) with multi-count events.
+    #[test]
+    fn tallied_batches_change_nothing() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let chip = crate::chip::load_path(&root.join("chips/akd1000.toml")).unwrap();
+        for model in ["ds-cnn-kws", "vww-akidanet-0.25-96"] {
+            let net = crate::model::load(&root.join(format!("models/zoo/{model}.toml"))).unwrap();
+            let placement = crate::map::map(&chip, &net, &crate::map::MapOptions::default());
+            let layout = crate::experiment::layout_of(&chip, &net, &placement).unwrap();
+            let opts = RunOptions {
+                steps: crate::experiment::default_steps(&chip),
+                ..RunOptions::default()
+            };
+            let mut eng = Engine::new(&chip, &net, &layout, &opts).unwrap();
+            assert_eq!(eng.mode, Mode::Dataflow);
+            let data = (0..net.input.len())
+                .map(|i| ((i * 2_654_435_761) >> 24) as u32 % 256)
+                .collect();
+            let frame = Frame::new(net.input, data).unwrap();
+            eng.tally = true;
+            let a = eng.simulate(&frame, true).unwrap();
+            eng.tally = false;
+            let b = eng.simulate(&frame, true).unwrap();
+            assert!(
+                a.stats.layers.iter().all(|l| l.counts.synops > 0),
+                "{model}"
+            );
+            assert_eq!(a.stats, b.stats, "{model}");
+            assert_eq!(a.traces, b.traces, "{model}");
+        }
+        let opts = RunOptions {
+            steps: 2,
+            dynapcnn_rule: DynapRule::Sinabs,
+            ..RunOptions::default()
+        };
+        let mut eng = speck_ball(&[&[0], &[1, 2], &[3, 4], &[5]], &opts);
+        assert!(eng.prog.iter().any(|p| p.funi.iter().any(Option::is_none)));
+        let data = (0..64 * 64).map(|i| (i % 5 == 0) as u32 * (1 + i % 3) as u32);
+        let frame = Frame::new(eng.hw.input, data.collect()).unwrap();
+        eng.tally = true;
+        let a = eng.simulate(&frame, true).unwrap();
+        eng.tally = false;
+        let b = eng.simulate(&frame, true).unwrap();
+        // conv2, split mid-channel over cores 1 and 2, must see input (the untrained
+        // network's later layers may stay silent).
+        assert!(a.stats.layers[..2].iter().all(|l| l.counts.synops > 0));
+        assert_eq!(a.stats, b.stats);
+        assert_eq!(a.traces, b.traces);
     }
 }

@@ -22,6 +22,7 @@ use crate::io::{LayerTrace, StepTrace};
 use crate::neuron::dynapcnn::LANES;
 use crate::neuron::{Arith, HwLayer, HwNeuron};
 use crate::report::{CoreStat, FrameStats, LayerStat, LinkStat, SynapseKind};
+use accumulate::Tally;
 use chip::Pending;
 
 use crate::io::MAX_INPUT_COUNT as MAX_COUNT;
@@ -38,6 +39,9 @@ enum Ev {
         /// Chip rule: runs of `events` that arrived together, `(arrival, end index)`;
         /// empty when all arrived at the batch's time (see [`Sim::serve_chip`]).
         groups: Vec<(Ps, u32)>,
+        /// What the batch costs this slot, counted once for all the consumer layer's slots
+        /// when it was sent ([`Sim::tally`]); `None`: counted while it is served.
+        tally: Option<Tally>,
     },
     /// A layer updates its neurons.
     Fire { layer: usize },
@@ -171,6 +175,11 @@ pub(super) struct Sim<'a> {
     tg: Vec<(u32, u32)>,
     /// Scratch: per destination slot, the spikes of one targeted send.
     buckets: Vec<Vec<Msg>>,
+    /// Scratch: per slot of a consumer layer, what the batch being sent costs it.
+    tally: Vec<Tally>,
+    /// Scratch: per group of a grouped consumer layer, the batch's reached positions and
+    /// events (see [`Self::tallies`]).
+    gtally: Vec<(u64, u64)>,
     /// Time-stepped with event-timed steps (no step model): per core id, its receive
     /// (synaptic input) timeline, apart from its send (neuron update and spike) timeline in
     /// `cores`; empty in the other modes.
@@ -343,6 +352,8 @@ impl<'a> Sim<'a> {
             tg,
             rec,
             buckets,
+            tally: Vec::new(),
+            gtally: Vec::new(),
             origin: 0,
             windows: 1,
             busy: Vec::new(),
@@ -631,6 +642,12 @@ impl<'a> Sim<'a> {
             if !hw.inputs.is_empty() {
                 continue;
             }
+            // Counted once for every slot, whose batches then carry no events but the
+            // arithmetic's (see `Self::tally`).
+            let tallied = spacing == 0 && !input.is_empty() && self.tallying();
+            if tallied {
+                self.tallies(l, input);
+            }
             for s in 0..eng.prog[l].slots.len() {
                 if spacing > 0 {
                     // One packet per event: a pixel's count becomes that many events.
@@ -649,12 +666,33 @@ impl<'a> Sim<'a> {
                                     slot: s,
                                     events,
                                     groups: Vec::new(),
+                                    tally: None,
                                 },
                             );
                             self.ls[l].pending += 1;
                             t += spacing;
                         }
                     }
+                } else if tallied {
+                    let events = if s == 0 {
+                        let mut events = self.pool.pop().unwrap_or_default();
+                        events.extend_from_slice(input);
+                        events
+                    } else {
+                        Vec::new()
+                    };
+                    self.q.push(
+                        start,
+                        Phase::Deliver,
+                        Ev::Batch {
+                            layer: l,
+                            slot: s,
+                            events,
+                            groups: Vec::new(),
+                            tally: Some(self.tally[s]),
+                        },
+                    );
+                    self.ls[l].pending += 1;
                 } else if !input.is_empty() {
                     // Batches go back to the pool once served: take them from it too.
                     let mut events = self.pool.pop().unwrap_or_default();
@@ -680,6 +718,7 @@ impl<'a> Sim<'a> {
                             slot: s,
                             events,
                             groups: Vec::new(),
+                            tally: None,
                         },
                     );
                     self.ls[l].pending += 1;
@@ -699,14 +738,18 @@ impl<'a> Sim<'a> {
                     slot,
                     mut events,
                     mut groups,
+                    tally,
                 } => {
                     if self.eng.mode == Mode::Chip {
                         self.serve_chip(t, layer, slot, &events, &groups);
                     } else {
-                        self.serve_acc(t, layer, slot, &events);
+                        self.serve_acc(t, layer, slot, &events, tally);
                     }
-                    events.clear();
-                    self.pool.push(events);
+                    // A tallied batch's other slots carry no vector.
+                    if events.capacity() > 0 {
+                        events.clear();
+                        self.pool.push(events);
+                    }
                     if groups.capacity() > 0 {
                         groups.clear();
                         self.gpool.push(groups);
@@ -753,6 +796,15 @@ impl<'a> Sim<'a> {
         let multicast = !eng.akida_cost.is_empty();
         let mut seen: Vec<(u32, Ps)> = Vec::new();
         let dests = &eng.dests[l][s];
+        // Tallied: each consumer layer's batches are counted at its first slot (dests hold
+        // a layer's slots in order), and only that slot, which does the arithmetic, gets
+        // the events; the last such destination gets the vector itself.
+        let tallied = self.tallying();
+        let last = if tallied {
+            dests.iter().rposition(|d| d.slot == 0)
+        } else {
+            dests.len().checked_sub(1)
+        };
         let mut events = Some(events);
         for (k, d) in dests.iter().enumerate() {
             let r = if multicast {
@@ -761,8 +813,17 @@ impl<'a> Sim<'a> {
                 self.mesh.send_path(&d.path, depart, packets)
             };
             let arrival = self.charge(l, s, r, packets);
+            let mut tally = None;
+            if tallied {
+                if d.slot == 0 {
+                    let ev = events.as_deref().unwrap_or_default();
+                    self.tallies(d.layer, ev);
+                }
+                tally = self.tally.get(d.slot).copied();
+            }
             let batch = match &events {
-                Some(_) if k + 1 == dests.len() => events.take().unwrap_or_default(),
+                _ if tally.is_some() && d.slot != 0 => Vec::new(),
+                Some(_) if Some(k) == last => events.take().unwrap_or_default(),
                 Some(ev) => {
                     let mut b = self.pool.pop().unwrap_or_default();
                     b.extend_from_slice(ev);
@@ -778,6 +839,7 @@ impl<'a> Sim<'a> {
                     slot: d.slot,
                     events: batch,
                     groups: Vec::new(),
+                    tally,
                 },
             );
             if eng.mode == Mode::Dataflow {
@@ -826,6 +888,7 @@ impl<'a> Sim<'a> {
                         slot: hs,
                         events: batch,
                         groups: Vec::new(),
+                        tally: None,
                     },
                 );
             }

@@ -3,7 +3,7 @@
 //! core is charged for the synaptic operations its own neurons saw.
 
 use super::{Msg, Sim};
-use crate::engine::program::Geo;
+use crate::engine::program::{Geo, PLayer};
 use crate::engine::queue::Ps;
 use crate::engine::Mode;
 use crate::neuron::Arith;
@@ -66,9 +66,273 @@ fn add_row16(row: &mut [i32], w: &[i16], scale: impl Fn(i16) -> i32) {
 /// Neurons per block of [`add_row16`]: two SSE vectors of 16-bit weights.
 const ADD_BLOCK16: usize = 16;
 
+/// What one batch costs one slot of its consumer layer: the synaptic operations its
+/// neurons see, the events that reach its filters (each costs an Akida NP weight reads) and
+/// the messages it stands for.
+#[derive(Debug, Clone, Copy, Default)]
+pub(super) struct Tally {
+    syn: u64,
+    hits: u64,
+    packets: u64,
+}
+
+/// `row += w * v` over 16-bit weights whose products with `v` fit 16 bits (the caller
+/// checks), as [`add_row16`] computes it.
+trait Row16: Copy {
+    fn add(self, row: &mut [i32], w: &[i16], v: i16);
+}
+
+/// The portable kernel: [`add_row16`], which LLVM vectorises for the baseline SSE2.
+#[derive(Clone, Copy)]
+struct Portable;
+
+impl Row16 for Portable {
+    #[inline(always)]
+    fn add(self, row: &mut [i32], w: &[i16], v: i16) {
+        if v == 1 {
+            add_row16(row, w, i32::from);
+        } else {
+            add_row16(row, w, |x| i32::from(x.wrapping_mul(v)));
+        }
+    }
+}
+
+/// AVX2, where the CPU has it (checked at run time by `pulp`, whose token makes the
+/// intrinsics safe to call): 16 products per `vpmullw`, widened by `vpmovsxwd`. The portable
+/// build cannot use them (no `-C target-cpu`), and its SSE2 code takes about two
+/// instructions a synaptic operation where this takes about half of one.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct Avx2(pulp::x86::V3);
+
+#[cfg(target_arch = "x86_64")]
+impl Row16 for Avx2 {
+    #[inline(always)]
+    fn add(self, row: &mut [i32], w: &[i16], v: i16) {
+        use std::arch::x86_64::__m256i;
+        let simd = self.0;
+        let n = row.len().min(w.len());
+        let (row, w) = (&mut row[..n], &w[..n]);
+        let (rc, rr) = pulp::as_arrays_mut::<16, i32>(row);
+        let (wc, wr) = pulp::as_arrays::<16, i16>(w);
+        let vv = simd.avx._mm256_set1_epi16(v);
+        for (a, x) in rc.iter_mut().zip(wc) {
+            let x: __m256i = pulp::cast(*x);
+            // Exact in 16 bits: |v| * max|w| <= i16::MAX (the caller's bound).
+            let prod = if v == 1 {
+                x
+            } else {
+                simd.avx2._mm256_mullo_epi16(x, vv)
+            };
+            let lo = simd
+                .avx2
+                ._mm256_cvtepi16_epi32(simd.avx._mm256_castsi256_si128(prod));
+            let hi = simd
+                .avx2
+                ._mm256_cvtepi16_epi32(simd.avx2._mm256_extracti128_si256::<1>(prod));
+            let [a0, a1]: [__m256i; 2] = pulp::cast(*a);
+            let sum = [
+                simd.avx2._mm256_add_epi32(a0, lo),
+                simd.avx2._mm256_add_epi32(a1, hi),
+            ];
+            *a = pulp::cast(sum);
+        }
+        for (a, &x) in rr.iter_mut().zip(wr) {
+            *a = a.wrapping_add(i32::from(x.wrapping_mul(v)));
+        }
+    }
+}
+
+/// The whole layer's arithmetic for `events` (no counting): what slot 0 does for every slot
+/// of a tallied batch ([`Sim::tallies`]), the same sums as [`Sim::serve_acc`]'s walk. The
+/// 16-bit rows run on AVX2 where the CPU has it: the sums are the same integers either way.
+fn accumulate(p: &PLayer, acc: &mut [i32], events: &[Msg]) {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(simd) = pulp::x86::V3::try_new() {
+        // The whole loop in the token's target-feature context, so that the kernel inlines.
+        return simd.vectorize(
+            #[inline(always)]
+            || accumulate_with(Avx2(simd), p, acc, events),
+        );
+    }
+    accumulate_with(Portable, p, acc, events)
+}
+
+/// [`accumulate`] with the 16-bit rows on `k`.
+#[inline(always)]
+fn accumulate_with(k: impl Row16, p: &PLayer, acc: &mut [i32], events: &[Msg]) {
+    let f = p.f;
+    if p.grouped.is_some() {
+        let ws = p.span_weights();
+        for &(idx, val) in events {
+            let (g0, g1) = p.group_of(idx as usize);
+            let (wf, c0) = if p.gcompact { (p.wf, 0) } else { (f, g0) };
+            p.for_spans(idx as usize, |pos, n, wb| {
+                if g1 - g0 == 1 {
+                    for i in 0..n {
+                        let q = (pos + i) * f + g0;
+                        acc[q] = acc[q].wrapping_add(ws[wb + i * wf + c0].wrapping_mul(val));
+                    }
+                } else {
+                    for i in 0..n {
+                        let q = (pos + i) * f;
+                        let w0 = wb + i * wf + c0;
+                        let w = &ws[w0..w0 + (g1 - g0)];
+                        add_row(&mut acc[q + g0..q + g1], w, |x| x.wrapping_mul(val));
+                    }
+                }
+            });
+        }
+        return;
+    }
+    for &(idx, val) in events {
+        let small = p.wmax16 != u32::MAX
+            && u64::from(val.unsigned_abs()) * u64::from(p.wmax16) <= i16::MAX as u64;
+        if small {
+            let ws = p.span_weights16();
+            let v = val as i16;
+            p.for_spans(idx as usize, |pos, n, wb| {
+                let len = n * f;
+                k.add(&mut acc[pos * f..pos * f + len], &ws[wb..wb + len], v);
+            });
+        } else {
+            let ws = p.span_weights();
+            p.for_spans(idx as usize, |pos, n, wb| {
+                let len = n * f;
+                let row = &mut acc[pos * f..pos * f + len];
+                let w = &ws[wb..wb + len];
+                if val == 1 {
+                    add_row(row, w, |x| x);
+                } else {
+                    add_row(row, w, |x| x.wrapping_mul(val));
+                }
+            });
+        }
+    }
+}
+
 impl Sim<'_> {
-    /// Integrates a batch into the layer's accumulator (all modes but the chip rule).
-    pub(super) fn serve_acc(&mut self, t: Ps, l: usize, s: usize, events: &[Msg]) {
+    /// Whether batches are counted once per consumer layer as they are sent
+    /// ([`Self::tallies`]): the layer-by-layer dataflow, where every slot receives every
+    /// event and slot 0 does the whole layer's arithmetic. The time-stepped modes send each
+    /// spike to the cores it reaches and count weight words per slot, as served.
+    pub(super) fn tallying(&self) -> bool {
+        let eng = self.eng;
+        eng.tally && eng.mode == Mode::Dataflow && !eng.targeted && eng.step_terms.is_none()
+    }
+
+    /// Per slot of layer `h`, into `self.tally`: what `events` cost it, the sums of
+    /// [`Self::serve_acc`]'s per-slot walk. A slot of whole channels sees, per event, the
+    /// positions the event reaches times its channels (of the event's group), so the batch is
+    /// walked once for all such slots, not once per slot (an AkidaNet frame's batches reach
+    /// up to 12 NPs each); only slots whose channels vary with the position walk it.
+    pub(super) fn tallies(&mut self, h: usize, events: &[Msg]) {
+        let eng = self.eng;
+        let p = &eng.prog[h];
+        let counts = eng.hw.arith == Arith::Dynapcnn;
+        let mult = |val: i32| if counts { val.max(0) as u64 } else { 1 };
+        let reached = |idx: u32| {
+            let (_, n, _, rows, _, _) = p.spans(idx as usize);
+            (n * rows) as u64
+        };
+        let packets = self.packets(events);
+        let mut tally = std::mem::take(&mut self.tally);
+        tally.clear();
+        tally.resize(
+            p.slots.len(),
+            Tally {
+                packets,
+                ..Tally::default()
+            },
+        );
+        match p.grouped {
+            None => {
+                // Positions reached, weighted by the event's multiplicity; events reaching any.
+                let (mut sum, mut hit) = (0u64, 0u64);
+                for &(idx, val) in events {
+                    let nr = reached(idx);
+                    sum += nr * mult(val);
+                    hit += u64::from(nr > 0);
+                }
+                for (s, t) in tally.iter_mut().enumerate() {
+                    if let Some((f0, f1)) = p.uniform_range(s) {
+                        let k = (f1 - f0) as u64;
+                        t.syn = sum * k;
+                        t.hits = if k > 0 { hit } else { 0 };
+                        continue;
+                    }
+                    for &(idx, val) in events {
+                        let mut reach = 0;
+                        p.for_spans(idx as usize, |pos, n, _| reach += p.reach(s, pos, n));
+                        t.syn += reach as u64 * mult(val);
+                        t.hits += u64::from(reach > 0);
+                    }
+                }
+            }
+            Some((cpg, fpg, hwin)) => {
+                // The same per group: an event reaches its group's channels only.
+                let mut g = std::mem::take(&mut self.gtally);
+                g.clear();
+                for &(idx, val) in events {
+                    let k = idx as usize / hwin / cpg;
+                    if k >= g.len() {
+                        g.resize(k + 1, (0, 0));
+                    }
+                    let nr = reached(idx);
+                    g[k].0 += nr * mult(val);
+                    g[k].1 += u64::from(nr > 0);
+                }
+                for (s, t) in tally.iter_mut().enumerate() {
+                    if let Some((f0, f1)) = p.uniform_range(s) {
+                        let top = f1.div_ceil(fpg).min(g.len());
+                        for (k, &(sum, hit)) in g.iter().enumerate().take(top).skip(f0 / fpg) {
+                            let mine = f1.min((k + 1) * fpg).saturating_sub(f0.max(k * fpg));
+                            if mine > 0 {
+                                t.syn += sum * mine as u64;
+                                t.hits += hit;
+                            }
+                        }
+                        continue;
+                    }
+                    for &(idx, val) in events {
+                        let (g0, g1) = p.group_of(idx as usize);
+                        let mut reach = 0;
+                        p.for_spans(idx as usize, |pos, n, _| {
+                            for i in 0..n {
+                                let (a, b) = p.frange(s, pos + i);
+                                reach += b.min(g1).saturating_sub(a.max(g0));
+                            }
+                        });
+                        t.syn += reach as u64 * mult(val);
+                        t.hits += u64::from(reach > 0);
+                    }
+                }
+                self.gtally = g;
+            }
+        }
+        self.tally = tally;
+    }
+
+    /// Integrates a batch into the layer's accumulator (all modes but the chip rule);
+    /// `tally`: its counts for this slot, worked out as it was sent ([`Self::tallies`]),
+    /// when only slot 0 does the arithmetic.
+    pub(super) fn serve_acc(
+        &mut self,
+        t: Ps,
+        l: usize,
+        s: usize,
+        events: &[Msg],
+        tally: Option<Tally>,
+    ) {
+        if let Some(k) = tally {
+            let eng = self.eng;
+            let p = &eng.prog[l];
+            if s == 0 {
+                accumulate(p, &mut self.ls[l].acc, events);
+            }
+            self.charge_served(t, l, s, k, 0);
+            return;
+        }
         let eng = self.eng;
         let p = &eng.prog[l];
         let slot = p.slots[s];
@@ -217,6 +481,16 @@ impl Sim<'_> {
             }
         }
         let packets = self.packets(events);
+        let k = Tally { syn, hits, packets };
+        self.charge_served(t, l, s, k, reads);
+    }
+
+    /// Charges slot `s` of layer `l` the service of a batch that arrived at `t`: what `k`
+    /// counts, plus `reads` weight words (`max_terms` step model).
+    fn charge_served(&mut self, t: Ps, l: usize, s: usize, k: Tally, reads: u64) {
+        let Tally { syn, hits, packets } = k;
+        let eng = self.eng;
+        let slot = eng.prog[l].slots[s];
         let work = match eng.akida_cost.get(l) {
             Some(c) => c[s].clocks(hits, syn) * eng.np_clock,
             None => syn * eng.tm.synop,
@@ -253,7 +527,8 @@ mod tests {
 
     /// The 16-bit path is the 32-bit one wherever the caller's bound admits it
     /// (|val| * max|w| <= i16::MAX), at the bound itself included, over row lengths that
-    /// leave every remainder of a block.
+    /// leave every remainder of a block; so do the tallied arithmetic's portable kernel and,
+    /// where the CPU has AVX2, its AVX2 one.
     #[test]
     fn sixteen_bit_products_equal_thirty_two_bit_ones_within_the_bound() {
         let mut seed = 0x2545_f491_u64;
@@ -262,7 +537,7 @@ mod tests {
             (seed >> 33) as i64
         };
         for wmax in [1i32, 7, 127, 181, 255, 32767] {
-            for len in [1usize, 15, 16, 17, 40] {
+            for len in [1usize, 15, 16, 17, 40, 64, 200] {
                 let w32: Vec<i32> = (0..len)
                     .map(|k| match k % 3 {
                         0 => wmax,
@@ -275,11 +550,21 @@ mod tests {
                 for val in [1, -1, top, -top, (next() % i64::from(top)) as i32 + 1] {
                     assert!(u64::from(val.unsigned_abs()) * wmax as u64 <= i16::MAX as u64);
                     let start: Vec<i32> = (0..len).map(|_| next() as i32).collect();
-                    let (mut a, mut b) = (start.clone(), start);
+                    let (mut a, mut b) = (start.clone(), start.clone());
                     add_row(&mut a, &w32, |x| x.wrapping_mul(val));
                     let v = val as i16;
                     add_row16(&mut b, &w16, |x| i32::from(x.wrapping_mul(v)));
                     assert_eq!(a, b, "wmax {wmax} len {len} val {val}");
+                    let mut c = start.clone();
+                    Portable.add(&mut c, &w16, v);
+                    assert_eq!(a, c, "portable: wmax {wmax} len {len} val {val}");
+                    // The AVX2 kernel where this CPU has it (the dispatch's other branch).
+                    #[cfg(target_arch = "x86_64")]
+                    if let Some(simd) = pulp::x86::V3::try_new() {
+                        let mut d = start;
+                        simd.vectorize(|| Avx2(simd).add(&mut d, &w16, v));
+                        assert_eq!(a, d, "AVX2: wmax {wmax} len {len} val {val}");
+                    }
                 }
             }
         }

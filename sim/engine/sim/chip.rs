@@ -320,6 +320,7 @@ impl Sim<'_> {
                 slot: d.slot,
                 events,
                 groups,
+                tally: None,
             },
         );
     }
