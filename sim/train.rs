@@ -62,6 +62,12 @@ pub struct TrainConfig {
     /// largest absolute weight (it keeps outliers from coarsening the 8-bit quantisation,
     /// and a neuron from being driven past several thresholds by one event); 0 leaves it out.
     pub weight_max_penalty: f32,
+    /// Weight of the paper's synaptic-operation loss term (sinabs's synops counter): per
+    /// frame, the synaptic operations the chip would perform, each spike (and input event)
+    /// times the number of neurons it reaches in the next weight layer (through sum
+    /// pooling, as the chip routes events), in loss units per synop; 0 leaves it out.
+    /// ASSUMPTION: the paper names the term but not its weight, so the default is 0 (off).
+    pub synops_weight: f32,
 }
 
 impl Default for TrainConfig {
@@ -75,6 +81,7 @@ impl Default for TrainConfig {
             peak: 4.0,
             shift_px: 8,
             weight_max_penalty: 0.0,
+            synops_weight: 0.0,
         }
     }
 }
@@ -90,6 +97,10 @@ pub struct EpochStat {
     pub train_error_px: f64,
     /// The same on the validation set, if one was given.
     pub val_error_px: Option<f64>,
+    /// Mean synaptic operations per training frame of the float network after the epoch
+    /// ([`Trainer::synops`]), whether or not the synops term is on; `None` from the Akida
+    /// and Loihi trainers, which have no such term.
+    pub train_synops: Option<f64>,
 }
 
 /// Why a network cannot be trained here.
@@ -190,6 +201,9 @@ pub struct Trainer {
     stages: Vec<Stage>,
     params: Vec<f32>,
     out: Shape,
+    /// Per activation (input first, as the forward pass returns them), the synops each unit
+    /// of it causes ([`synop_fanouts`]); empty where the activation is not counted.
+    fan: Vec<Vec<f32>>,
 }
 
 pub(crate) fn unsupported(net: &Network, l: usize, reason: impl Into<String>) -> TrainError {
@@ -311,11 +325,30 @@ impl Trainer {
                 out.len()
             )));
         }
+        let fan = synop_fanouts(&stages);
         Ok(Trainer {
             stages,
             params,
             out,
+            fan,
         })
+    }
+
+    /// Synaptic operations of one frame given a forward pass's activations: every input
+    /// event and every spike of an IF layer times the neurons it reaches in the next
+    /// weight layer (the chip's sum pooling between them routes each event to one pooled
+    /// position; avg pooling, which sinabs maps to sum pooling on the chip, likewise); the
+    /// output layer's spikes leave the chip and cost none.
+    pub(crate) fn synops_of(&self, acts: &[Vec<f32>]) -> f64 {
+        acts.iter()
+            .zip(&self.fan)
+            .map(|(a, f)| a.iter().zip(f).map(|(&v, &n)| (v * n) as f64).sum::<f64>())
+            .sum()
+    }
+
+    /// Synaptic operations of the float network (one sinabs step) on `input`.
+    pub fn synops(&self, input: &[f32]) -> f64 {
+        self.synops_of(&self.forward(input).0)
     }
 
     /// Writes the trained parameters back into `net`'s layers.
@@ -353,6 +386,28 @@ impl Trainer {
         }
         let errs: Vec<f64> = samples.par_iter().map(|s| self.error_px(s)).collect();
         errs.iter().sum::<f64>() / samples.len() as f64
+    }
+
+    /// [`Self::mean_error_px`] and the mean synaptic operations per frame ([`Self::synops`])
+    /// over `samples` from one forward pass each (0 and 0 for none), summed in sample order.
+    pub fn mean_error_and_synops(&self, samples: &[Sample]) -> (f64, f64) {
+        if samples.is_empty() {
+            return (0.0, 0.0);
+        }
+        let per: Vec<(f64, f64)> = samples
+            .par_iter()
+            .map(|s| {
+                let (acts, _) = self.forward(&s.input);
+                let (x, y) = decode(&acts[acts.len() - 1]);
+                let err = ((x + 0.5 - s.target[0]) as f64).hypot((y + 0.5 - s.target[1]) as f64);
+                (err, self.synops_of(&acts))
+            })
+            .collect();
+        let n = samples.len() as f64;
+        (
+            per.iter().map(|p| p.0).sum::<f64>() / n,
+            per.iter().map(|p| p.1).sum::<f64>() / n,
+        )
     }
 
     /// Activations after each stage (input first) and the pre-activations of each stage.
@@ -447,15 +502,50 @@ impl Trainer {
                 2.0 * (a - t) / n
             })
             .collect();
-        (loss / n as f64, self.backprop(acts, pre, g))
+        let (syn, extra) = self.synops_term(acts, cfg);
+        (
+            loss / n as f64 + syn,
+            self.backprop_with(acts, pre, g, &extra),
+        )
+    }
+
+    /// The synops term's loss and its gradient with respect to each activation (empty when
+    /// the term is off, so that training without it is bit-identical to before it existed).
+    pub(crate) fn synops_term(&self, acts: &[Vec<f32>], cfg: &TrainConfig) -> (f64, Vec<Vec<f32>>) {
+        if cfg.synops_weight == 0.0 {
+            return (0.0, Vec::new());
+        }
+        let lam = cfg.synops_weight;
+        let loss = lam as f64 * self.synops_of(acts);
+        (
+            loss,
+            self.fan
+                .iter()
+                .map(|f| f.iter().map(|&n| lam * n).collect())
+                .collect(),
+        )
     }
 
     /// The gradient with respect to [`Self::params`] of a loss whose gradient with respect
-    /// to the output is `g`, from a forward pass's activations and pre-activations.
-    pub(crate) fn backprop(&self, acts: &[Vec<f32>], pre: &[Vec<f32>], g: Vec<f32>) -> Vec<f32> {
+    /// to the output is `g`, from a forward pass's activations and pre-activations, where
+    /// the loss may also depend on the activations between stages:
+    /// `extra[k]` (when present and not empty) is its gradient with respect to activation
+    /// `k` (input first), added where the backward pass reaches that activation.
+    pub(crate) fn backprop_with(
+        &self,
+        acts: &[Vec<f32>],
+        pre: &[Vec<f32>],
+        g: Vec<f32>,
+        extra: &[Vec<f32>],
+    ) -> Vec<f32> {
         let mut g = g;
         let mut grad = vec![0f32; self.params.len()];
         for (i, st) in self.stages.iter().enumerate().rev() {
+            if let Some(e) = extra.get(i + 1).filter(|e| !e.is_empty()) {
+                for (gv, &ev) in g.iter_mut().zip(e) {
+                    *gv += ev;
+                }
+            }
             let gz: Vec<f32> = g
                 .iter()
                 .zip(&pre[i])
@@ -580,10 +670,12 @@ impl Trainer {
             }
             let loss = loss_sum / batches.max(1) as f64;
             check_finite(epoch, loss, &self.params)?;
+            let (train_error_px, train_synops) = self.mean_error_and_synops(train);
             let stat = EpochStat {
                 epoch,
                 loss,
-                train_error_px: self.mean_error_px(train),
+                train_error_px,
+                train_synops: Some(train_synops),
                 val_error_px: (!val.is_empty()).then(|| self.mean_error_px(val)),
             };
             progress(&stat);
@@ -591,6 +683,48 @@ impl Trainer {
         }
         Ok(stats)
     }
+}
+
+/// Per activation of the chain (input first), the synaptic operations one unit of it causes:
+/// the input and each IF layer's spikes are counted, every unit times the neurons it reaches
+/// in the next weight layer, found by walking back from that layer through the pooling and
+/// flattening between (which route events, not weigh them: the chip sums pooled events).
+/// The last stage's output, and activations that are not spikes, get an empty entry.
+fn synop_fanouts(stages: &[Stage]) -> Vec<Vec<f32>> {
+    let n = stages.len();
+    // reach[k]: synops per unit of activation k were it an event (None: no weight layer
+    // follows before the output).
+    let mut reach: Vec<Option<Vec<f32>>> = vec![None; n + 1];
+    for k in (0..n).rev() {
+        let st = &stages[k];
+        let len = st.input.len();
+        reach[k] = match st.step {
+            Step::Conv(g) => {
+                // Fan-out of each input = the conv's gradient to its input for all-ones
+                // weights and output gradient: exact at the borders too.
+                let (ones_w, ones_z) = (vec![1f32; st.w.1], vec![1f32; st.output.len()]);
+                let (mut gw, mut dx) = (vec![0f32; st.w.1], vec![0f32; len]);
+                conv_bwd(&g, &ones_w, &vec![0f32; len], &ones_z, &mut gw, &mut dx);
+                Some(dx)
+            }
+            Step::Linear => Some(vec![st.output.len() as f32; len]),
+            Step::Pool(g, _) => reach[k + 1].as_ref().map(|next| {
+                let mut r = vec![0f32; len];
+                g.each(|out, taps| taps.for_each(|t| r[t] += next[out]));
+                r
+            }),
+            Step::Flatten => reach[k + 1].clone(),
+        };
+    }
+    (0..=n)
+        .map(|k| {
+            let spikes = k == 0 || matches!(stages[k - 1].act, Act::If { .. });
+            match (&reach[k], spikes) {
+                (Some(r), true) => r.clone(),
+                _ => Vec::new(),
+            }
+        })
+        .collect()
 }
 
 /// Refuses training data that does not fit a network reading `input` and writing `out`

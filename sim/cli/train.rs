@@ -94,6 +94,11 @@ pub struct TrainArgs {
     /// normalisation); 0 leaves it out.
     #[arg(long, default_value_t = 0.0)]
     pub weight_max_penalty: f32,
+    /// Weight of the paper's synaptic-operation loss term (sinabs's synops counter), in
+    /// loss units per synop of a frame; 0 (the default, an ASSUMPTION: the paper gives no
+    /// weight) leaves it out. Applies to the sinabs-rule training and the chip-rule stage.
+    #[arg(long, default_value_t = 0.0)]
+    pub synops_weight: f32,
     /// Chip to train for: its family picks the trainer and the default model, and the
     /// trained network is checked on it (DynapCNN: both rules; Akida and Loihi: the
     /// integer engine).
@@ -197,6 +202,10 @@ struct TrainReport {
     chip_rule_paper_steps_error_px: Option<f64>,
     /// The same, frames without an answer.
     chip_rule_paper_steps_silent_frames: usize,
+    /// DynapCNN: mean synaptic operations per validation frame of the trained float network
+    /// (one sinabs step, the synops loss term's count); null for the other chips or without
+    /// validation frames.
+    val_synops: Option<f64>,
 }
 
 /// What `train` prints when the chip rejects the model (before any training).
@@ -297,6 +306,7 @@ struct Trained {
     folded_val_error_px: Option<f64>,
     fold_changed_frames: usize,
     model_file: Option<PathBuf>,
+    val_synops: Option<f64>,
 }
 
 pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
@@ -329,6 +339,10 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
     anyhow::ensure!(
         a.weight_max_penalty.is_finite() && a.weight_max_penalty >= 0.0,
         "--weight-max-penalty must be a number >= 0"
+    );
+    anyhow::ensure!(
+        a.synops_weight.is_finite() && a.synops_weight >= 0.0,
+        "--synops-weight must be a number >= 0"
     );
     anyhow::ensure!(a.frames >= 1, "--frames must be at least 1");
     for (what, p) in [("--input", a.input.as_deref()), ("--val", a.val.as_deref())] {
@@ -440,6 +454,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
         seed: a.seed,
         shift_px: a.shift_px,
         weight_max_penalty: a.weight_max_penalty,
+        synops_weight: a.synops_weight,
         ..TrainConfig::default()
     };
     if !a.json {
@@ -547,11 +562,15 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
             });
         }
         train::save_npz(&net, &a.output)?;
+        let val_synops = (!val.is_empty())
+            .then(|| Trainer::new(&net).map(|t| t.mean_error_and_synops(&val).1))
+            .transpose()?;
         Trained {
             epochs,
             folded_val_error_px: None,
             fold_changed_frames: 0,
             model_file: None,
+            val_synops,
         }
     } else if let Some(mut t) = loihi {
         let epochs = t.fit(&samples, &val, &cfg, progress)?;
@@ -568,6 +587,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
             folded_val_error_px: int_err,
             fold_changed_frames: changed,
             model_file: Some(model_file),
+            val_synops: None,
         }
     } else if let Some(mut t) = akida {
         let epochs = t.fit(&samples, &val, &cfg, progress)?;
@@ -585,6 +605,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
             folded_val_error_px: folded_err,
             fold_changed_frames: changed,
             model_file: Some(model_file),
+            val_synops: None,
         }
     } else {
         unreachable!("one trainer is built")
@@ -672,6 +693,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
         chip_rule_paper_steps: paper_check.map(|_| chip_steps),
         chip_rule_paper_steps_error_px: paper_check.and_then(|c| c.error_px),
         chip_rule_paper_steps_silent_frames: paper_check.map_or(0, |c| c.silent_frames),
+        val_synops: trained.val_synops,
     };
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -751,6 +773,14 @@ fn write_model(
         cfg.shift_px,
         weights.display()
     );
+    // Spelled out only when on, so that a run without the terms writes the same header as
+    // before they existed.
+    if cfg.weight_max_penalty > 0.0 {
+        command += &format!(" --weight-max-penalty {}", cfg.weight_max_penalty);
+    }
+    if cfg.synops_weight > 0.0 {
+        command += &format!(" --synops-weight {}", cfg.synops_weight);
+    }
     let header = format!(
         "{} trained by `{command}`\n\
          ({how}), on {input};\n\

@@ -581,6 +581,7 @@ impl AkidaTrainer {
                 loss,
                 train_error_px: self.mean_error_px(train),
                 val_error_px: (!val.is_empty()).then(|| self.mean_error_px(val)),
+                train_synops: None,
             };
             // The argmax error swings from epoch to epoch while the loss falls (a level
             // more or less moves a peak): keep the epoch that did best on validation.

@@ -357,7 +357,9 @@ impl ChipRuleTrainer {
             ChipLoss::Softmax => {
                 let out = &acts[acts.len() - 1];
                 let (loss, g) = softmax_loss(out, s.target, cfg.sigma_px);
-                (loss, self.base.backprop(&acts, &pre, g))
+                // The synops term on the chip's rates: synops per presentation.
+                let (syn, extra) = self.base.synops_term(&acts, cfg);
+                (loss + syn, self.base.backprop_with(&acts, &pre, g, &extra))
             }
         }
     }

@@ -837,6 +837,7 @@ impl LoihiTrainer {
                 loss,
                 train_error_px: self.mean_error_px(train),
                 val_error_px: (!val.is_empty()).then(|| self.mean_error_px(val)),
+                train_synops: None,
             };
             if let Some(v) = stat.val_error_px {
                 if best.as_ref().is_none_or(|b| v < b.0) {

@@ -383,3 +383,174 @@ fn train_cli_writes_weights_and_checks_them_on_the_chip() {
         assert!(r.stderr.contains(says), "{bad:?}: {}", r.stderr);
     }
 }
+
+/// conv 2 3x3 s2 -> IF -> conv 2 3x3 -> IF -> avg pool 2 -> flatten -> linear 4 -> IF, with
+/// positive weights: on positive inputs every pre-activation stays above zero, where the
+/// surrogate (1 / threshold) is the floor's mean slope, so central differences over steps
+/// of many spikes check the synops term's gradient. Thresholds keep the counts in the
+/// thousands (exact in f32).
+fn positive_net() -> Network {
+    let layers = vec![
+        layer("a", conv(2, 3, 2, Padding::Explicit([1, 1])), msif(1e-4)),
+        layer("b", conv(2, 3, 1, Padding::Explicit([1, 1])), msif(1.0)),
+        layer(
+            "p",
+            pool(PoolKind::Avg, 2, Padding::Explicit([0, 0])),
+            Neuron::None,
+        ),
+        layer("f", Op::Flatten, Neuron::None),
+        layer("l", linear(4), msif(100.0)),
+    ];
+    network("pos", Shape::new(1, 9, 9), layers, 4, |_, r| {
+        r.random_range(0.1..0.5)
+    })
+}
+
+#[test]
+fn the_synops_terms_gradient_matches_central_differences() {
+    let net = positive_net();
+    let mut t = Trainer::new(&net).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let s = Sample {
+        input: (0..81).map(|_| rng.random_range(0.5..2.0)).collect(),
+        target: [0.5, 1.5],
+    };
+    let lam = 1e-4f32;
+    let on = TrainConfig {
+        synops_weight: lam,
+        ..TrainConfig::default()
+    };
+    let off = TrainConfig::default();
+    // The term alone: the MSE parts of the two losses come from the same forward pass.
+    let term = |t: &Trainer| t.gradient(&s, &on).0 - t.gradient(&s, &off).0;
+    let (l_on, g_on) = t.gradient(&s, &on);
+    let (l_off, g_off) = t.gradient(&s, &off);
+    assert!(
+        ((l_on - l_off) - lam as f64 * t.synops(&s.input)).abs() <= 1e-6 * l_on.abs(),
+        "the term is the weight times the count"
+    );
+    let g: Vec<f32> = g_on.iter().zip(&g_off).map(|(a, b)| a - b).collect();
+    let scale = g.iter().fold(0f32, |m, v| m.max(v.abs()));
+    assert!(scale > 0.0);
+    // Each activation is linear in one weight while every pre-activation stays positive,
+    // so the step can be large: it stays inside the weights' range (0.1..0.5).
+    let eps = 0.05f32;
+    let mut nonzero = 0;
+    for (i, &gi) in g.iter().enumerate() {
+        let p0 = t.params()[i];
+        t.params_mut()[i] = p0 + eps;
+        let up = term(&t);
+        t.params_mut()[i] = p0 - eps;
+        let down = term(&t);
+        t.params_mut()[i] = p0;
+        let fd = ((up - down) / (2.0 * eps as f64)) as f32;
+        assert!(
+            (fd - gi).abs() <= 0.02 * fd.abs() + 1e-4 * scale,
+            "param {i}: backprop {gi} vs central difference {fd}"
+        );
+        nonzero += (fd != 0.0) as usize;
+    }
+    // The first two layers' weights move the count; the last layer's (whose spikes leave
+    // the chip) do not.
+    assert_eq!(nonzero, 2 * 9 + 2 * 2 * 9, "{g:?}");
+}
+
+/// conv 2 3x3 (padding 1) -> IF -> sum pool 2 -> flatten -> linear 2 -> IF, every weight
+/// 0.5 at threshold 1, so the engine's 8-bit weights are exact and one sinabs step spikes
+/// as the float trainer does.
+fn halves_net(kind: PoolKind) -> Network {
+    let layers = vec![
+        layer("c", conv(2, 3, 1, Padding::Explicit([1, 1])), msif(1.0)),
+        layer("p", pool(kind, 2, Padding::Explicit([0, 0])), Neuron::None),
+        layer("f", Op::Flatten, Neuron::None),
+        layer("l", linear(2), msif(1.0)),
+    ];
+    network("halves", Shape::new(1, 4, 4), layers, 1, |_, _| 0.5)
+}
+
+#[test]
+fn the_synops_count_is_the_chips_on_a_hand_case_and_the_engines() {
+    // One event at the corner (0, 0) of the 4 x 4 input: it reaches 2 channels x 4
+    // positions (the 3 x 3 windows centred on (0..2, 0..2)) = 8 synops. Each of those 8
+    // neurons gets 0.5: no spike. Two events there: 1.0, each fires once: the 8 spikes are
+    // in pool windows (0, 0) of each channel, each reaching the 2 linear neurons: 16 more.
+    let t = Trainer::new(&halves_net(PoolKind::Sum)).unwrap();
+    let mut input = vec![0f32; 16];
+    input[0] = 1.0;
+    assert_eq!(t.synops(&input), 8.0);
+    input[0] = 2.0;
+    assert_eq!(t.synops(&input), 2.0 * 8.0 + 16.0);
+    // Avg pooling is sum pooling on the chip: the same count, not a quarter of it.
+    let ta = Trainer::new(&halves_net(PoolKind::Avg)).unwrap();
+    assert_eq!(ta.synops(&input), 2.0 * 8.0 + 16.0);
+    // An event at (1, 1) is in the 3 x 3 windows centred on (0..=2, 0..=2): 9 positions x
+    // 2 channels.
+    let mut mid = vec![0f32; 16];
+    mid[5] = 1.0;
+    assert_eq!(t.synops(&mid), 18.0);
+
+    // The engine, sinabs rule, one step, on random event frames: the same total.
+    use neurochip::engine::{DynapRule, Engine, Frame, Layout, RunOptions};
+    let chip = neurochip::chip::load("speck2f").unwrap();
+    let net = halves_net(PoolKind::Sum);
+    let opts = RunOptions {
+        dynapcnn_rule: DynapRule::Sinabs,
+        ..RunOptions::default()
+    };
+    let layout = Layout::sequential(&chip, &net).unwrap();
+    let e = Engine::new(&chip, &net, &layout, &opts).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    for _ in 0..5 {
+        let counts: Vec<u32> = (0..16).map(|_| rng.random_range(0..4u32)).collect();
+        let f: Vec<f32> = counts.iter().map(|&c| c as f32).collect();
+        let r = e
+            .run(&[Frame::new(Shape::new(1, 4, 4), counts.clone()).unwrap()])
+            .unwrap();
+        assert_eq!(r.synops as f64, t.synops(&f), "frame {counts:?}");
+    }
+}
+
+/// A positive synops weight lowers the count, and gives the same weights for any thread
+/// count (as weight 0 does). That weight 0 is byte for byte the trainer before the term
+/// existed was checked against main's binary (the note); the code path adds nothing then.
+#[test]
+fn the_synops_term_off_is_the_old_trainer_and_on_lowers_the_count_for_any_threads() {
+    let (train, val) = (blobs(200, 5), blobs(50, 6));
+    let run = |threads: usize, lam: f32| {
+        let cfg = TrainConfig {
+            epochs: 4,
+            batch: 16,
+            lr: 1e-2,
+            shift_px: 2,
+            synops_weight: lam,
+            ..TrainConfig::default()
+        };
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let mut t = Trainer::new(&blob_net()).unwrap();
+            let stats = t.fit(&train, &val, &cfg, |_| {}).unwrap();
+            (t.params().to_vec(), stats)
+        })
+    };
+    let (p0, s0) = run(2, 0.0);
+    let (p0b, _) = run(1, 0.0);
+    assert!(p0.iter().zip(&p0b).all(|(a, b)| a.to_bits() == b.to_bits()));
+    // The reported count is the float network's after the last epoch.
+    let mut t0 = Trainer::new(&blob_net()).unwrap();
+    t0.params_mut().copy_from_slice(&p0);
+    assert_eq!(s0[3].train_synops, Some(t0.mean_error_and_synops(&train).1));
+    let (pa, sa) = run(1, 2e-4);
+    let (pb, _) = run(3, 2e-4);
+    assert!(
+        pa.iter().zip(&pb).all(|(a, b)| a.to_bits() == b.to_bits()),
+        "weights differ between 1 and 3 threads"
+    );
+    let (c0, ca) = (s0[3].train_synops.unwrap(), sa[3].train_synops.unwrap());
+    assert!(
+        ca < 0.8 * c0,
+        "synops per frame without the term {c0}, with it {ca}"
+    );
+}
