@@ -370,6 +370,8 @@ fn train_cli_writes_weights_and_checks_them_on_the_chip() {
         (vec!["--epochs", "0"], "--epochs"),
         (vec!["--frames", "0"], "--frames"),
         (vec!["--weight-max-penalty=nan"], "--weight-max-penalty"),
+        (vec!["--synops-weight=nan"], "--synops-weight"),
+        (vec!["--synops-weight=-1"], "--synops-weight"),
         (vec!["--input", "x.npy"], "x.npy"),
         (vec!["-o", "/no/such/dir/w.npz"], "/no/such/dir/w.npz"),
     ] {
@@ -387,8 +389,8 @@ fn train_cli_writes_weights_and_checks_them_on_the_chip() {
 /// conv 2 3x3 s2 -> IF -> conv 2 3x3 -> IF -> avg pool 2 -> flatten -> linear 4 -> IF, with
 /// positive weights: on positive inputs every pre-activation stays above zero, where the
 /// surrogate (1 / threshold) is the floor's mean slope, so central differences over steps
-/// of many spikes check the synops term's gradient. Thresholds keep the counts in the
-/// thousands (exact in f32).
+/// of many spikes check the synops term's gradient. Thresholds keep the counts between
+/// thousands and about 10^5 (exact in f32), so that each floor's rounding is small.
 fn positive_net() -> Network {
     let layers = vec![
         layer("a", conv(2, 3, 2, Padding::Explicit([1, 1])), msif(1e-4)),
