@@ -67,6 +67,27 @@ fn add_row16(row: &mut [i32], w: &[i16], scale: impl Fn(i16) -> i32) {
 /// Neurons per block of [`add_row16`]: two SSE vectors of 16-bit weights.
 const ADD_BLOCK16: usize = 16;
 
+/// `row += w * val` over 32-bit weights; a unit event adds the weights as they are.
+#[inline(always)]
+fn add_row_times(row: &mut [i32], w: &[i32], val: i32) {
+    if val == 1 {
+        add_row(row, w, |x| x);
+    } else {
+        add_row(row, w, |x| x.wrapping_mul(val));
+    }
+}
+
+/// `row += w * v` over 16-bit weights whose products with `v` fit 16 bits (the caller
+/// checks); a unit event widens the weights as they are.
+#[inline(always)]
+fn add_row16_times(row: &mut [i32], w: &[i16], v: i16) {
+    if v == 1 {
+        add_row16(row, w, i32::from);
+    } else {
+        add_row16(row, w, |x| i32::from(x.wrapping_mul(v)));
+    }
+}
+
 /// Adds one event at input `idx` of value `val` into `acc`, every neuron it reaches (the
 /// whole layer's rows, whichever slots hold them); not for grouped convolutions.
 #[inline]
@@ -129,11 +150,7 @@ struct Portable;
 impl Row16 for Portable {
     #[inline(always)]
     fn add(self, row: &mut [i32], w: &[i16], v: i16) {
-        if v == 1 {
-            add_row16(row, w, i32::from);
-        } else {
-            add_row16(row, w, |x| i32::from(x.wrapping_mul(v)));
-        }
+        add_row16_times(row, w, v);
     }
 }
 
@@ -241,11 +258,7 @@ fn accumulate_with(k: impl Row16, p: &PLayer, acc: &mut [i32], events: &[Msg]) {
                 let len = n * f;
                 let row = &mut acc[pos * f..pos * f + len];
                 let w = &ws[wb..wb + len];
-                if val == 1 {
-                    add_row(row, w, |x| x);
-                } else {
-                    add_row(row, w, |x| x.wrapping_mul(val));
-                }
+                add_row_times(row, w, val);
             });
         }
     }
@@ -515,11 +528,7 @@ impl Sim<'_> {
                         let len = n * f;
                         let row = &mut acc[pos * f..pos * f + len];
                         let w = &ws[wb..wb + len];
-                        if v == 1 {
-                            add_row16(row, w, i32::from);
-                        } else {
-                            add_row16(row, w, |x| i32::from(x.wrapping_mul(v)));
-                        }
+                        add_row16_times(row, w, v);
                         reach += p.reach(s, pos, n);
                     });
                 } else {
@@ -528,11 +537,7 @@ impl Sim<'_> {
                         let len = n * f;
                         let row = &mut acc[pos * f..pos * f + len];
                         let w = &ws[wb..wb + len];
-                        if val == 1 {
-                            add_row(row, w, |x| x);
-                        } else {
-                            add_row(row, w, |x| x.wrapping_mul(val));
-                        }
+                        add_row_times(row, w, val);
                         reach += p.reach(s, pos, n);
                     });
                 }
