@@ -77,34 +77,22 @@ fn rally(c: &mut Criterion, name: &str, chip: &str, net: Network, frames: usize)
     g.throughput(Throughput::Elements(r.inferences_run as u64));
     g.bench_function("run_from_rally", |b| b.iter(run));
     // The framing alone: the recording decoded and cut, nothing simulated.
-    g.bench_function("frames_only", |b| {
-        b.iter(|| {
-            FrameSource::open(
-                input,
-                gt.as_deref(),
-                frames,
-                net.input,
-                InputSource::Host,
-                1,
-            )
-            .unwrap()
-            .drain()
-            .unwrap()
-            .len()
-        })
-    });
+    let cut = || {
+        FrameSource::open(
+            input,
+            gt.as_deref(),
+            frames,
+            net.input,
+            InputSource::Host,
+            1,
+        )
+        .unwrap()
+        .drain()
+        .unwrap()
+    };
+    g.bench_function("frames_only", |b| b.iter(|| cut().len()));
     // The same frames, cut once beforehand, through the engine `run` builds.
-    let inputs = FrameSource::open(
-        input,
-        gt.as_deref(),
-        frames,
-        net.input,
-        InputSource::Host,
-        1,
-    )
-    .unwrap()
-    .drain()
-    .unwrap();
+    let inputs = cut();
     if let Some(dir) = std::env::var_os("NEUROCHIP_DUMP_RALLY_FRAMES") {
         dump_frames(&Path::new(&dir).join(format!("{name}.npy")), &inputs);
     }

@@ -67,6 +67,42 @@ fn add_row16(row: &mut [i32], w: &[i16], scale: impl Fn(i16) -> i32) {
 /// Neurons per block of [`add_row16`]: two SSE vectors of 16-bit weights.
 const ADD_BLOCK16: usize = 16;
 
+/// Whether `w * val` computed in 16 bits is the 32-bit product for every weight of `p`:
+/// |w| <= wmax16 and |val| * wmax16 fits 16 bits (then the 16-bit rows are exact).
+#[inline(always)]
+fn fits16(p: &PLayer, val: i32) -> bool {
+    p.wmax16 != u32::MAX && u64::from(val.unsigned_abs()) * u64::from(p.wmax16) <= i16::MAX as u64
+}
+
+/// One span of a grouped convolution's event of value `val`: `n` positions from `pos`, each
+/// adding the group's channels `g0..g1` (weights from `wb`, `wf` a position, the group's
+/// first at `c0`).
+#[inline(always)]
+fn add_grouped_span(
+    acc: &mut [i32],
+    ws: &[i32],
+    f: usize,
+    (pos, n, wb): (usize, usize, usize),
+    (g0, g1): (usize, usize),
+    (wf, c0): (usize, usize),
+    val: i32,
+) {
+    if g1 - g0 == 1 {
+        // Depthwise: one neuron per position.
+        for i in 0..n {
+            let q = (pos + i) * f + g0;
+            acc[q] = acc[q].wrapping_add(ws[wb + i * wf + c0].wrapping_mul(val));
+        }
+    } else {
+        for i in 0..n {
+            let q = (pos + i) * f;
+            let w0 = wb + i * wf + c0;
+            let w = &ws[w0..w0 + (g1 - g0)];
+            add_row(&mut acc[q + g0..q + g1], w, |x| x.wrapping_mul(val));
+        }
+    }
+}
+
 /// `row += w * val` over 32-bit weights; a unit event adds the weights as they are.
 #[inline(always)]
 fn add_row_times(row: &mut [i32], w: &[i32], val: i32) {
@@ -99,8 +135,7 @@ fn add_event(p: &PLayer, acc: &mut [i32], idx: usize, val: i32) {
     // so `w * val` computed in 16 bits is the 32-bit product. A unit event (every Loihi
     // spike) adds the 32-bit weights as they are: no product, and no widening of 16-bit
     // ones (two instructions per four lanes without SSE4.1).
-    let small = p.wmax16 != u32::MAX
-        && u64::from(val.unsigned_abs()) * u64::from(p.wmax16) <= i16::MAX as u64;
+    let small = fits16(p, val);
     if val == 1 {
         let ws = p.span_weights();
         for r in 0..rows {
@@ -225,26 +260,13 @@ fn accumulate_with(k: impl Row16, p: &PLayer, acc: &mut [i32], events: &[Msg]) {
             let (g0, g1) = p.group_of(idx as usize);
             let (wf, c0) = if p.gcompact { (p.wf, 0) } else { (f, g0) };
             p.for_spans(idx as usize, |pos, n, wb| {
-                if g1 - g0 == 1 {
-                    for i in 0..n {
-                        let q = (pos + i) * f + g0;
-                        acc[q] = acc[q].wrapping_add(ws[wb + i * wf + c0].wrapping_mul(val));
-                    }
-                } else {
-                    for i in 0..n {
-                        let q = (pos + i) * f;
-                        let w0 = wb + i * wf + c0;
-                        let w = &ws[w0..w0 + (g1 - g0)];
-                        add_row(&mut acc[q + g0..q + g1], w, |x| x.wrapping_mul(val));
-                    }
-                }
+                add_grouped_span(acc, ws, f, (pos, n, wb), (g0, g1), (wf, c0), val);
             });
         }
         return;
     }
     for &(idx, val) in events {
-        let small = p.wmax16 != u32::MAX
-            && u64::from(val.unsigned_abs()) * u64::from(p.wmax16) <= i16::MAX as u64;
+        let small = fits16(p, val);
         if small {
             let ws = p.span_weights16();
             let v = val as i16;
@@ -498,29 +520,13 @@ impl Sim<'_> {
                         }
                     }
                     if s == 0 {
-                        if g1 - g0 == 1 {
-                            // Depthwise: one neuron per position.
-                            for i in 0..n {
-                                let q = (pos + i) * f + g0;
-                                acc[q] =
-                                    acc[q].wrapping_add(ws[wb + i * wf + c0].wrapping_mul(val));
-                            }
-                        } else {
-                            for i in 0..n {
-                                let q = (pos + i) * f;
-                                let row = &mut acc[q + g0..q + g1];
-                                let w0 = wb + i * wf + c0;
-                                let w = &ws[w0..w0 + (g1 - g0)];
-                                add_row(row, w, |x| x.wrapping_mul(val));
-                            }
-                        }
+                        add_grouped_span(acc, ws, f, (pos, n, wb), (g0, g1), (wf, c0), val);
                     }
                 });
             } else if s == leader {
                 // 16-bit products where they are exact: |w| <= wmax16 and |val| * wmax16
                 // fits 16 bits, so `w * val` computed in 16 bits is the 32-bit product.
-                let small = p.wmax16 != u32::MAX
-                    && u64::from(val.unsigned_abs()) * u64::from(p.wmax16) <= i16::MAX as u64;
+                let small = fits16(p, val);
                 if small {
                     let ws = p.span_weights16();
                     let v = val as i16;
