@@ -1061,6 +1061,61 @@ mod tests {
         }
     }
 
+    /// The Loihi kernels' AVX2 paths (the LIF pass, the unit-event rows of the synaptic
+    /// input) give exactly what the portable ones give: every count, time and energy of
+    /// the frame, and every layer's spikes and state, on the trained Loihi 2 ball network's
+    /// 5-core and mapped layouts, over frames that make every layer spike.
+    #[test]
+    fn loihi_avx2_kernels_equal_the_portable_ones() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let chip = crate::chip::load_path(&root.join("chips/loihi2.toml")).unwrap();
+        let net = crate::model::load(&root.join("models/ball-loihi2-trained.toml")).unwrap();
+        let p = crate::map::map(&chip, &net, &crate::map::MapOptions::default());
+        assert!(p.ok, "{:?}", p.violations);
+        let layouts = [
+            Layout::sequential(&chip, &net).unwrap(),
+            crate::experiment::layout_of(&chip, &net, &p).unwrap(),
+        ];
+        let (h, w) = (net.input.h, net.input.w);
+        let mut spiked = vec![0u64; 0];
+        for layout in layouts {
+            let opts = RunOptions {
+                steps: 20,
+                ..RunOptions::default()
+            };
+            let eng = Engine::new(&chip, &net, &layout, &opts).unwrap();
+            for (cy, cx, r) in [
+                (30.0f64, 34.0f64, 3.0f64),
+                (12.0, 50.0, 5.0),
+                (40.0, 10.0, 8.0),
+            ] {
+                let px: Vec<bool> = (0..h * w)
+                    .map(|i| {
+                        let (y, x) = ((i / w) as f64, (i % w) as f64);
+                        (y - cy).hypot(x - cx) <= r || (i * 7919) % 97 == 0
+                    })
+                    .collect();
+                let frame = Frame::from_binary(h, w, &px).unwrap();
+                let has_avx2 = sim::force_portable(true);
+                let portable = eng.simulate(&frame, true);
+                sim::force_portable(false);
+                let best = eng.simulate(&frame, true);
+                let (portable, best) = (portable.unwrap(), best.unwrap());
+                assert_eq!(
+                    format!("{portable:?}"),
+                    format!("{best:?}"),
+                    "avx2 {has_avx2}"
+                );
+                spiked.resize(portable.stats.layers.len(), 0);
+                for (k, l) in portable.stats.layers.iter().enumerate() {
+                    spiked[k] += l.counts.spikes;
+                }
+            }
+        }
+        // Not vacuous: every layer spiked in some frame.
+        assert!(spiked.iter().all(|&s| s > 0), "{spiked:?}");
+    }
+
     /// The reach table's entry of every input and slot equals the walk over the event's
     /// spans it replaces (neurons of the slot reached; their weights in whole words plus
     /// the axon's entry), on each family's ball network, on sequential and mapped layouts

@@ -27,6 +27,32 @@ use chip::Pending;
 
 use crate::io::MAX_INPUT_COUNT as MAX_COUNT;
 
+/// The AVX2 token where the CPU has it (checked at run time by `pulp`) for the Loihi
+/// kernels ([`stepped::lif_pass`], the unit-event rows of the synaptic input); `None` in a
+/// test thread that asked for the portable kernels ([`force_portable`]).
+#[cfg(target_arch = "x86_64")]
+#[inline]
+fn avx2() -> Option<pulp::x86::V3> {
+    #[cfg(test)]
+    if PORTABLE.with(|p| p.get()) {
+        return None;
+    }
+    pulp::x86::V3::try_new()
+}
+
+#[cfg(test)]
+thread_local! {
+    static PORTABLE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Tests: the Loihi kernels of this thread's runs take the portable path (`true`) or the
+/// CPU's best (`false`); returns whether the CPU has AVX2, i.e. whether the two differ.
+#[cfg(test)]
+pub(super) fn force_portable(on: bool) -> bool {
+    PORTABLE.with(|p| p.set(on));
+    cfg!(target_arch = "x86_64") && pulp::x86::V3::try_new().is_some()
+}
+
 /// An event value: spike count (DynapCNN), 1 (Loihi), activation or potential (Akida).
 type Msg = (u32, i32);
 
@@ -861,14 +887,21 @@ impl<'a> Sim<'a> {
         for &h in &eng.hw.layers[l].outputs {
             let nh = eng.prog[h].slots.len();
             buckets.resize_with(buckets.len().max(nh), Vec::new);
-            if matches!(eng.fans[h], Fan::All) {
-                for b in &mut buckets[..nh] {
-                    b.extend_from_slice(&events);
+            match &eng.fans[h] {
+                Fan::All => {
+                    for b in &mut buckets[..nh] {
+                        b.extend_from_slice(&events);
+                    }
                 }
-            } else {
-                for &(idx, v) in &events {
-                    for &k in eng.fans[h].slots(idx as usize).unwrap_or(&[]) {
-                        buckets[k as usize].push((idx, v));
+                Fan::Some { off, slots } => {
+                    // The table read once per event, outside the pushes (which the
+                    // compiler cannot tell apart from the engine's tables).
+                    let bk = &mut buckets[..nh];
+                    for &(idx, v) in &events {
+                        let i = idx as usize;
+                        for &k in &slots[off[i] as usize..off[i + 1] as usize] {
+                            bk[k as usize].push((idx, v));
+                        }
                     }
                 }
             }

@@ -209,6 +209,97 @@ pub fn lif_step8(
     Some((f, act))
 }
 
+/// [`lif_step8`] in AVX2 intrinsics (`pulp`'s token: the CPU has AVX2, checked at run
+/// time), the same integers lane by lane: one 256-bit register per array, 32-bit multiplies
+/// (`vpmulld`), and the range check and the lane masks as sign-bit masks (`vmovmskps`),
+/// where the compiler's code for [`lif_step8`] packs booleans byte by byte.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+pub fn lif_step8_avx2(
+    simd: pulp::x86::V3,
+    a: &mut [i32; LANES8],
+    u: &mut [i32; LANES8],
+    v: &mut [i32; LANES8],
+    bias: &[i32; LANES8],
+    k: &Lif8,
+) -> Option<(u32, u32)> {
+    use std::arch::x86_64::__m256i;
+    const M: i32 = MAX_UV as i32;
+    let (x2, x1) = (simd.avx2, simd.avx);
+    let (va, vu, vv, vb): (__m256i, __m256i, __m256i, __m256i) = (
+        pulp::cast(*a),
+        pulp::cast(*u),
+        pulp::cast(*v),
+        pulp::cast(*bias),
+    );
+    let mask = |m: __m256i| sign_mask8(simd, m);
+    // |a| < limit, |u| < M and |v| < M, each as `bound - 1 - |x| >= 0` (wrapping: |i32::MIN|
+    // stays negative and fails too): a sign bit in any lane sends the block to the scalar path.
+    let lim = x1._mm256_set1_epi32(k.limit.wrapping_sub(1));
+    let m1 = x1._mm256_set1_epi32(M - 1);
+    let bad = x2._mm256_or_si256(
+        x2._mm256_sub_epi32(lim, x2._mm256_abs_epi32(va)),
+        x2._mm256_or_si256(
+            x2._mm256_sub_epi32(m1, x2._mm256_abs_epi32(vu)),
+            x2._mm256_sub_epi32(m1, x2._mm256_abs_epi32(vv)),
+        ),
+    );
+    if mask(bad) != 0 {
+        return None;
+    }
+    let zero = x1._mm256_setzero_si256();
+    let any = x2._mm256_or_si256(x2._mm256_or_si256(va, vu), x2._mm256_or_si256(vv, vb));
+    let active = !mask(x2._mm256_cmpeq_epi32(any, zero)) & 0xff;
+    let decay = |y: __m256i, kk: i32| trunc0_mul32x8(simd, y, kk);
+    let shl = simd.sse2._mm_cvtsi32_si128(k.shl as i32);
+    let shr = simd.sse2._mm_cvtsi32_si128(k.shr as i32);
+    let x = x2._mm256_sra_epi32(x2._mm256_sll_epi32(va, shl), shr);
+    let decayed = x2._mm256_add_epi32(decay(vu, k.ku), x2._mm256_slli_epi32::<6>(x));
+    // Lava wraps once (see lif_step): above M down by 2M, at or below -M up by 2M.
+    let two_m = x1._mm256_set1_epi32(2 * M);
+    let over = x2._mm256_cmpgt_epi32(decayed, x1._mm256_set1_epi32(M));
+    let under = x2._mm256_cmpgt_epi32(x1._mm256_set1_epi32(1 - M), decayed);
+    let nu = x2._mm256_add_epi32(
+        x2._mm256_sub_epi32(decayed, x2._mm256_and_si256(over, two_m)),
+        x2._mm256_and_si256(under, two_m),
+    );
+    let sum = x2._mm256_add_epi32(x2._mm256_add_epi32(decay(vv, k.kv), nu), vb);
+    let nv = x2._mm256_min_epi32(x2._mm256_max_epi32(sum, x1._mm256_set1_epi32(1 - M)), m1);
+    let fired = x2._mm256_cmpgt_epi32(nv, x1._mm256_set1_epi32(k.thr));
+    *u = pulp::cast(nu);
+    *v = pulp::cast(x2._mm256_andnot_si256(fired, nv));
+    *a = [0; LANES8];
+    Some((mask(fired), active))
+}
+
+/// The sign bits of the eight lanes of `m` as a lane mask.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn sign_mask8(simd: pulp::x86::V3, m: std::arch::x86_64::__m256i) -> u32 {
+    let f: std::arch::x86_64::__m256 = pulp::cast(m);
+    simd.avx._mm256_movemask_ps(f) as u32
+}
+
+/// [`trunc0_mul32`] on eight lanes (`|y| < 2^23`, `k <= 4096`): `|y|` split at bit 12, each
+/// partial product below 2^24.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn trunc0_mul32x8(
+    simd: pulp::x86::V3,
+    y: std::arch::x86_64::__m256i,
+    k: i32,
+) -> std::arch::x86_64::__m256i {
+    let x2 = simd.avx2;
+    let k = simd.avx._mm256_set1_epi32(k);
+    let s = x2._mm256_srai_epi32::<31>(y);
+    let m = x2._mm256_abs_epi32(y);
+    let hi = x2._mm256_mullo_epi32(x2._mm256_srli_epi32::<12>(m), k);
+    let low12 = simd.avx._mm256_set1_epi32(DECAY_UNITY as i32 - 1);
+    let lo = x2._mm256_mullo_epi32(x2._mm256_and_si256(m, low12), k);
+    let r = x2._mm256_add_epi32(hi, x2._mm256_srli_epi32::<12>(lo));
+    x2._mm256_sub_epi32(x2._mm256_xor_si256(r, s), s)
+}
+
 /// How Lava's Dense encodes a weight matrix, decided from its signs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SignMode {
@@ -319,8 +410,24 @@ mod tests {
                     0
                 };
             }
+            // Now and then a lane at the ends of i32 (refused: beyond every bound).
+            if case % 97 == 0 {
+                a[case % LANES8] = i32::MIN;
+            }
+            if case % 89 == 0 {
+                u[(case / 3) % LANES8] = if case % 2 == 0 { i32::MAX } else { i32::MIN };
+            }
             let (mut a2, mut u2, mut v2) = (a, u, v);
             let got = lif_step8(&mut a2, &mut u2, &mut v2, &b, &k);
+            // The AVX2 kernel where this CPU has it: the same answer and the same state.
+            #[cfg(target_arch = "x86_64")]
+            if let Some(simd) = pulp::x86::V3::try_new() {
+                let (mut a3, mut u3, mut v3) = (a, u, v);
+                let got3 =
+                    simd.vectorize(|| lif_step8_avx2(simd, &mut a3, &mut u3, &mut v3, &b, &k));
+                assert_eq!(got3, got, "AVX2, case {case}: a {a:?} u {u:?} v {v:?}");
+                assert_eq!((a3, u3, v3), (a2, u2, v2), "AVX2, case {case}");
+            }
             let mut want = (0u32, 0u32);
             let (mut u1, mut v1) = (u, v);
             for j in 0..LANES8 {

@@ -124,10 +124,111 @@ fn add_row16_times(row: &mut [i32], w: &[i16], v: i16) {
     }
 }
 
+/// `row += w` over 32-bit weights: a unit event's row (every Loihi spike and input).
+trait Unit32: Copy {
+    fn add1(self, row: &mut [i32], w: &[i32]);
+}
+
+impl Unit32 for Portable {
+    #[inline(always)]
+    fn add1(self, row: &mut [i32], w: &[i32]) {
+        add_row(row, w, |x| x);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Unit32 for Avx2 {
+    /// Eight lanes per `vpaddd` where SSE2 takes two, on rows of whole blocks of eight on
+    /// the shipped Loihi networks (rows are positions times 8 to 128 channels).
+    #[inline(always)]
+    fn add1(self, row: &mut [i32], w: &[i32]) {
+        use std::arch::x86_64::__m256i;
+        let simd = self.0;
+        let n = row.len().min(w.len());
+        let (row, w) = (&mut row[..n], &w[..n]);
+        let (rc, rr) = pulp::as_arrays_mut::<8, i32>(row);
+        let (wc, wr) = pulp::as_arrays::<8, i32>(w);
+        // Rows of up to eight vectors (positions times channels, most of them) unrolled
+        // whole: a jump on the length instead of a loop's bookkeeping per vector.
+        match rc.len() {
+            1 => add8::<1>(simd, rc, wc),
+            2 => add8::<2>(simd, rc, wc),
+            3 => add8::<3>(simd, rc, wc),
+            4 => add8::<4>(simd, rc, wc),
+            5 => add8::<5>(simd, rc, wc),
+            6 => add8::<6>(simd, rc, wc),
+            7 => add8::<7>(simd, rc, wc),
+            8 => add8::<8>(simd, rc, wc),
+            _ => {
+                for (a, x) in rc.iter_mut().zip(wc) {
+                    let (a0, x0): (__m256i, __m256i) = (pulp::cast(*a), pulp::cast(*x));
+                    *a = pulp::cast(simd.avx2._mm256_add_epi32(a0, x0));
+                }
+            }
+        }
+        for (a, &x) in rr.iter_mut().zip(wr) {
+            *a = a.wrapping_add(x);
+        }
+    }
+}
+
+/// `a += x` over exactly `N` vectors of eight lanes (nothing if either is not `N` long).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn add8<const N: usize>(simd: pulp::x86::V3, a: &mut [[i32; 8]], x: &[[i32; 8]]) {
+    use std::arch::x86_64::__m256i;
+    if let (Ok(a), Ok(x)) = (
+        <&mut [[i32; 8]; N]>::try_from(a),
+        <&[[i32; 8]; N]>::try_from(x),
+    ) {
+        for j in 0..N {
+            let (a0, x0): (__m256i, __m256i) = (pulp::cast(a[j]), pulp::cast(x[j]));
+            a[j] = pulp::cast(simd.avx2._mm256_add_epi32(a0, x0));
+        }
+    }
+}
+
+/// The events of `events` that slot `s` of layer `p` leads (the first slot each reaches,
+/// by `fan`), added into `acc` by [`add_event_with`]. A unit event's rows run on AVX2 where the
+/// CPU has it (checked at run time by `pulp`): the sums are the same integers either way.
+fn add_led(p: &PLayer, acc: &mut [i32], events: &[Msg], fan: &Fan, s: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(simd) = super::avx2() {
+        // The whole loop in the token's target-feature context, so that the kernel inlines.
+        return simd.vectorize(
+            #[inline(always)]
+            || add_led_with(Avx2(simd), p, acc, events, fan, s),
+        );
+    }
+    add_led_with(Portable, p, acc, events, fan, s)
+}
+
+/// [`add_led`] with a unit event's rows on `k`.
+#[inline(always)]
+fn add_led_with(k: impl Unit32, p: &PLayer, acc: &mut [i32], ev: &[Msg], fan: &Fan, s: usize) {
+    match fan {
+        Fan::All if s != 0 => {}
+        Fan::All => ev
+            .iter()
+            .for_each(|&(i, v)| add_event_with(k, p, acc, i as usize, v)),
+        Fan::Some { .. } => {
+            for &(idx, val) in ev {
+                if fan
+                    .slots(idx as usize)
+                    .is_some_and(|ss| ss[0] as usize == s)
+                {
+                    add_event_with(k, p, acc, idx as usize, val);
+                }
+            }
+        }
+    }
+}
+
 /// Adds one event at input `idx` of value `val` into `acc`, every neuron it reaches (the
-/// whole layer's rows, whichever slots hold them); not for grouped convolutions.
-#[inline]
-fn add_event(p: &PLayer, acc: &mut [i32], idx: usize, val: i32) {
+/// whole layer's rows, whichever slots hold them); not for grouped convolutions. A unit
+/// event's rows go to `k`.
+#[inline(always)]
+fn add_event_with(k: impl Unit32, p: &PLayer, acc: &mut [i32], idx: usize, val: i32) {
     let f = p.f;
     let (pos, n, wb, rows, dpos, dw) = p.spans(idx);
     let len = n * f;
@@ -138,9 +239,12 @@ fn add_event(p: &PLayer, acc: &mut [i32], idx: usize, val: i32) {
     let small = fits16(p, val);
     if val == 1 {
         let ws = p.span_weights();
-        for r in 0..rows {
-            let (q, w0) = ((pos + r * dpos) * f, wb - r * dw);
-            add_row(&mut acc[q..q + len], &ws[w0..w0 + len], |x| x);
+        // Row r at (pos + r dpos) f with weights at wb - r dw, stepped rather than multiplied.
+        let (mut q, mut w0) = (pos * f, wb);
+        for _ in 0..rows {
+            k.add1(&mut acc[q..q + len], &ws[w0..w0 + len]);
+            q += dpos * f;
+            w0 = w0.wrapping_sub(dw);
         }
     } else if small {
         let ws = p.span_weights16();
@@ -447,29 +551,25 @@ impl Sim<'_> {
         if let (Some(rt), None) = (&eng.reach[l], p.grouped) {
             // The counts from the engine's table, then the arithmetic of the events whose
             // first reached slot this is (see below): the same sums as the walk.
-            for &(idx, val) in walked {
-                let (reach, rd) = rt.at(idx as usize, s);
-                let mult = if counts { val.max(0) as u64 } else { 1 };
-                syn += u64::from(reach) * mult;
-                hits += u64::from(reach > 0);
-                reads += u64::from(rd);
-            }
-            match fan {
-                Fan::All if s != 0 => {}
-                Fan::All => walked
-                    .iter()
-                    .for_each(|&(i, v)| add_event(p, acc, i as usize, v)),
-                Fan::Some { .. } => {
-                    for &(idx, val) in walked {
-                        if fan
-                            .slots(idx as usize)
-                            .is_some_and(|ss| ss[0] as usize == s)
-                        {
-                            add_event(p, acc, idx as usize, val);
-                        }
-                    }
+            if counts {
+                for &(idx, val) in walked {
+                    let (reach, rd) = rt.at(idx as usize, s);
+                    syn += u64::from(reach) * val.max(0) as u64;
+                    hits += u64::from(reach > 0);
+                    reads += u64::from(rd);
                 }
+            } else {
+                // One synaptic operation per neuron reached (Loihi, Akida): no multiplicity.
+                let (mut sy, mut hi, mut rs) = (0u64, 0u64, 0u64);
+                for &(idx, _) in walked {
+                    let (reach, rd) = rt.at(idx as usize, s);
+                    sy += u64::from(reach);
+                    hi += u64::from(reach > 0);
+                    rs += u64::from(rd);
+                }
+                (syn, hits, reads) = (syn + sy, hits + hi, reads + rs);
             }
+            add_led(p, acc, walked, fan, s);
         }
         let walked = if eng.reach[l].is_some() && p.grouped.is_none() {
             &[]
@@ -607,6 +707,38 @@ impl Sim<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The unit-event row kernels (`row += w`) equal the scalar sum, over every row length
+    /// from 0 to 150 (each unrolled length of the AVX2 kernel, its loop and remainders), with
+    /// wrapping at the ends of i32.
+    #[test]
+    fn unit_rows_equal_the_scalar_sum() {
+        let mut seed = 0x9e37_79b9_u64;
+        let mut next = move || {
+            seed = seed.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
+            (seed >> 32) as u32 as i32
+        };
+        for len in 0..=150usize {
+            let w: Vec<i32> = (0..len).map(|_| next()).collect();
+            let start: Vec<i32> = (0..len)
+                .map(|k| if k % 5 == 0 { i32::MAX - 1 } else { next() })
+                .collect();
+            let want: Vec<i32> = start
+                .iter()
+                .zip(&w)
+                .map(|(a, x)| a.wrapping_add(*x))
+                .collect();
+            let mut a = start.clone();
+            Portable.add1(&mut a, &w);
+            assert_eq!(a, want, "portable, len {len}");
+            #[cfg(target_arch = "x86_64")]
+            if let Some(simd) = pulp::x86::V3::try_new() {
+                let mut b = start;
+                simd.vectorize(|| Avx2(simd).add1(&mut b, &w));
+                assert_eq!(b, want, "AVX2, len {len}");
+            }
+        }
+    }
 
     /// The 16-bit path is the 32-bit one wherever the caller's bound admits it
     /// (|val| * max|w| <= i16::MAX), at the bound itself included, over row lengths that

@@ -122,7 +122,7 @@ const LIF_BLOCK: usize = 8;
 
 /// Whether every element of `a`, `u` and `v` is zero: one OR over blocks whose length the
 /// compiler knows, so that it becomes vector ORs and one test.
-#[inline]
+#[inline(always)]
 fn at_rest(a: &[i32; LIF_BLOCK], u: &[i32; LIF_BLOCK], v: &[i32; LIF_BLOCK]) -> bool {
     let mut m = [0i32; LIF_BLOCK / 2];
     for k in 0..LIF_BLOCK / 2 {
@@ -137,7 +137,7 @@ const LIF_GROUP: usize = 4 * LIF_BLOCK;
 
 /// Whether every element of `a`, `u` and `v` (each [`LIF_GROUP`] long) is zero: ORs into
 /// four lanes, so that it becomes a few vector ORs and one test.
-#[inline]
+#[inline(always)]
 fn group_at_rest(a: &[i32], u: &[i32], v: &[i32]) -> bool {
     let (Ok(a), Ok(u), Ok(v)) = (
         <&[i32; LIF_GROUP]>::try_from(a),
@@ -236,7 +236,99 @@ fn attribute(
 ///
 /// `bias` is the effective bias per neuron (channel-last, as the state) where it varies
 /// over the layer, empty where `params.bias` applies to every neuron.
+///
+/// Where the CPU has AVX2 (checked at run time by `pulp`), the whole pass is compiled for
+/// it: the compiler's vector code for the 8-lane kernel and the rest tests then works on
+/// one 256-bit register per array, with 32-bit multiplies (`vpmulld`), where the portable
+/// build (no `-C target-cpu`) has SSE2's two registers and emulated multiplies. Integer
+/// arithmetic throughout, so the results are the same either way.
 pub(super) fn lif_pass(
+    p: &PLayer,
+    params: LifParams,
+    bias: &[i64],
+    st: &mut LayerState,
+    out: &mut Vec<(u32, i32, u32)>,
+    slot_spikes: &mut [u64],
+    slot_active: &mut [u64],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(simd) = super::avx2() {
+        // The whole pass in the token's target-feature context, so that its helpers inline.
+        return simd.vectorize(
+            #[inline(always)]
+            || {
+                lif_pass_with(
+                    Avx2(simd),
+                    p,
+                    params,
+                    bias,
+                    st,
+                    out,
+                    slot_spikes,
+                    slot_active,
+                )
+            },
+        );
+    }
+    lif_pass_with(Portable, p, params, bias, st, out, slot_spikes, slot_active)
+}
+
+/// One 8-lane LIF step, as [`loihi::lif_step8`] computes it.
+trait Step8: Copy {
+    fn step(
+        self,
+        a: &mut [i32; LIF_BLOCK],
+        u: &mut [i32; LIF_BLOCK],
+        v: &mut [i32; LIF_BLOCK],
+        bias: &[i32; LIF_BLOCK],
+        k: &loihi::Lif8,
+    ) -> Option<(u32, u32)>;
+}
+
+/// The portable kernel: [`loihi::lif_step8`], the compiler's vector code for SSE2.
+#[derive(Clone, Copy)]
+struct Portable;
+
+impl Step8 for Portable {
+    #[inline(always)]
+    fn step(
+        self,
+        a: &mut [i32; LIF_BLOCK],
+        u: &mut [i32; LIF_BLOCK],
+        v: &mut [i32; LIF_BLOCK],
+        bias: &[i32; LIF_BLOCK],
+        k: &loihi::Lif8,
+    ) -> Option<(u32, u32)> {
+        loihi::lif_step8(a, u, v, bias, k)
+    }
+}
+
+/// AVX2 where the CPU has it: [`loihi::lif_step8_avx2`].
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct Avx2(pulp::x86::V3);
+
+#[cfg(target_arch = "x86_64")]
+impl Step8 for Avx2 {
+    #[inline(always)]
+    fn step(
+        self,
+        a: &mut [i32; LIF_BLOCK],
+        u: &mut [i32; LIF_BLOCK],
+        v: &mut [i32; LIF_BLOCK],
+        bias: &[i32; LIF_BLOCK],
+        k: &loihi::Lif8,
+    ) -> Option<(u32, u32)> {
+        loihi::lif_step8_avx2(self.0, a, u, v, bias, k)
+    }
+}
+
+/// [`lif_pass`] with the 8-lane kernel `kern`, for whichever instruction set its caller is
+/// compiled for.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn lif_pass_with(
+    kern: impl Step8,
     p: &PLayer,
     params: LifParams,
     bias: &[i64],
@@ -252,13 +344,15 @@ pub(super) fn lif_pass(
     // whole blocks of them are skipped on one test, whichever slots hold them (a layer
     // split by C-order chunks alternates slots every few neurons of the channel-last
     // state). A neuron that computes finds its slot from the runs, in order.
-    let (acc, u, v) = (&mut st.acc, &mut st.u, &mut st.v);
+    let n = st.acc.len();
+    // All three the layer's length (as the engine sizes them), so that the per-block
+    // slices below need no bounds checks of their own.
+    let (acc, u, v) = (&mut st.acc[..], &mut st.u[..n], &mut st.v[..n]);
     let skip = params.bias == 0 && bias.is_empty();
     let bias = (!bias.is_empty()).then_some(bias);
     let k8 = loihi::Lif8::new(&params);
     let runs = &p.runs[..];
     let mut ri = 0usize;
-    let n = acc.len();
     let mut base = 0usize;
     while base + LIF_BLOCK <= n {
         if skip && base.is_multiple_of(LIF_GROUP) {
@@ -294,7 +388,7 @@ pub(super) fn lif_pass(
                 Some(b) => std::array::from_fn(|j| b[j] as i32),
                 None => [params.bias as i32; LIF_BLOCK],
             };
-            if let Some((fired, active)) = loihi::lif_step8(a8, u8, v8, &b8, &k8) {
+            if let Some((fired, active)) = kern.step(a8, u8, v8, &b8, &k8) {
                 attribute(base, fired, active, runs, &mut ri, out, slot_active);
                 base = end;
                 continue;
