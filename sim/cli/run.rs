@@ -226,7 +226,11 @@ pub fn run_run(a: RunArgs) -> anyhow::Result<Outcome> {
             a.speck.dvs_pool,
         )?
     };
-    let truth = gt.as_deref().map(load_truth).transpose()?;
+    // A recording's source read the ground truth already (parsing it is most of opening).
+    let truth = match input.truth() {
+        Some(t) => Some(t.clone()),
+        None => gt.as_deref().map(load_truth).transpose()?,
+    };
     let trace = match (&a.trace_layers, a.trace || a.trace_out.is_some()) {
         (Some(names), _) => Trace::Layers(names.clone()),
         (None, true) => Trace::All,

@@ -109,6 +109,17 @@ impl FrameSource {
         })
     }
 
+    /// The ground truth a recording's frames follow, as read when the source was opened
+    /// (`None` for a `.npy` sequence, which reads none, or without one), so that a caller
+    /// scoring against the same file need not read it again.
+    pub fn truth(&self) -> Option<&GroundTruth> {
+        match &self.kind {
+            Kind::Roi(r) => r.truth.as_ref(),
+            Kind::Polarity(p) => p.truth.as_ref(),
+            Kind::Npy(_) | Kind::Held(_) => None,
+        }
+    }
+
     /// Appends up to about `want` next frames to `out` (a recording may give a few more)
     /// and returns how many; 0 at the end. A recording that gave no frame at all is an
     /// error.
