@@ -50,7 +50,10 @@ thread_local! {
 #[cfg(test)]
 pub(super) fn force_portable(on: bool) -> bool {
     PORTABLE.with(|p| p.set(on));
-    cfg!(target_arch = "x86_64") && pulp::x86::V3::try_new().is_some()
+    #[cfg(target_arch = "x86_64")]
+    return pulp::x86::V3::try_new().is_some();
+    #[cfg(not(target_arch = "x86_64"))]
+    false
 }
 
 /// An event value: spike count (DynapCNN), 1 (Loihi), activation or potential (Akida).
