@@ -981,7 +981,11 @@ impl<'a> Sim<'a> {
             // From the pool: the batch is returned to it once served, so a fresh vector
             // here would grow the pool by one every send.
             let mut mine: Vec<Msg> = self.pool.pop().unwrap_or_default();
-            mine.extend(out.iter().filter(|e| e.2 as usize == s).map(|e| (e.0, e.1)));
+            // A LIF pass counts every spike of `out` into its slot's `slot_spikes`, so a slot
+            // without spikes needs no scan of the layer's (a tiled layer's slots are many).
+            if nspk > 0 || !matches!(hw.neuron, HwNeuron::Lif(_)) {
+                mine.extend(out.iter().filter(|e| e.2 as usize == s).map(|e| (e.0, e.1)));
+            }
             let packets = if counts {
                 mine.iter().map(|e| e.1.max(0) as u64).sum()
             } else {
