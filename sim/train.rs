@@ -58,6 +58,14 @@ pub struct TrainConfig {
     /// ROI follows its own answers sees the ball further from the centre than frames
     /// centred by the ground truth show.
     pub shift_px: usize,
+    /// Spread of the random translation: 0 draws it uniformly in `-shift_px..=shift_px`
+    /// per axis; above 0, a normal deviate of this standard deviation, rounded to pixels and
+    /// clipped to `+-shift_px`. A tracker's ROI is centred on its previous answer, so the
+    /// ball sits off the ROI's centre by the ball's motion (which frames cut on the truth
+    /// already show) plus the detector's own last error: a normal spread the size of that
+    /// error trains on the ROI offsets closed-loop tracking produces, where a wide uniform
+    /// one also trains the detector to ignore where the motion puts the ball.
+    pub shift_sigma_px: f32,
     /// Weight of the paper's extra loss term, the sum over weight layers of each layer's
     /// largest absolute weight (it keeps outliers from coarsening the 8-bit quantisation,
     /// and a neuron from being driven past several thresholds by one event); 0 leaves it out.
@@ -68,6 +76,80 @@ pub struct TrainConfig {
     /// pooling, as the chip routes events), in loss units per synop; 0 leaves it out.
     /// ASSUMPTION: the paper names the term but not its weight, so the default is 0 (off).
     pub synops_weight: f32,
+    /// How the learning rate changes from epoch to epoch ([`LrSchedule::Constant`]: `lr`
+    /// throughout, the trainers' behaviour before schedules existed).
+    pub lr_schedule: LrSchedule,
+}
+
+/// The learning rate of each epoch, from the configured `lr` (Adam's moments carry on
+/// across epochs: a schedule scales the step, it does not restart the optimiser).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum LrSchedule {
+    /// `lr` every epoch.
+    Constant,
+    /// `lr * factor^floor((epoch - 1) / every)`: `factor` times smaller every `every` epochs.
+    Step {
+        /// Epochs per stage (at least 1).
+        every: usize,
+        /// Scale from one stage to the next (in (0, 1] to decay).
+        factor: f32,
+    },
+    /// `lr * (1 + cos(pi (epoch - 1) / epochs)) / 2`: half a cosine from `lr` at the first
+    /// epoch towards 0 after the last (SGDR's annealing without restarts, Loshchilov and
+    /// Hutter 2017).
+    Cosine,
+}
+
+impl LrSchedule {
+    /// The learning rate of `epoch` (from 1) of `epochs`, for a configured `lr`.
+    pub fn lr_at(self, lr: f32, epoch: usize, epochs: usize) -> f32 {
+        match self {
+            LrSchedule::Constant => lr,
+            LrSchedule::Step { every, factor } => {
+                let k = (epoch.saturating_sub(1) / every.max(1)).min(i32::MAX as usize) as i32;
+                (lr as f64 * (factor as f64).powi(k)) as f32
+            }
+            LrSchedule::Cosine => {
+                let f = epoch.saturating_sub(1) as f64 / epochs.max(1) as f64;
+                (lr as f64 * 0.5 * (1.0 + (std::f64::consts::PI * f).cos())) as f32
+            }
+        }
+    }
+
+    /// Parses `constant`, `cosine` or `step:EVERY:FACTOR` (EVERY >= 1, FACTOR in (0, 1]).
+    pub fn parse(s: &str) -> Result<LrSchedule, String> {
+        let bad = || {
+            format!(
+                "`{s}`: expected `constant`, `cosine` or `step:EVERY:FACTOR` \
+                 (EVERY >= 1 epochs, FACTOR in (0, 1])"
+            )
+        };
+        match s {
+            "constant" => Ok(LrSchedule::Constant),
+            "cosine" => Ok(LrSchedule::Cosine),
+            _ => {
+                let mut it = s.strip_prefix("step:").ok_or_else(bad)?.split(':');
+                let every: usize = it.next().and_then(|v| v.parse().ok()).ok_or_else(bad)?;
+                let factor: f32 = it.next().and_then(|v| v.parse().ok()).ok_or_else(bad)?;
+                if it.next().is_some() || every == 0 || !(factor > 0.0 && factor <= 1.0) {
+                    return Err(bad());
+                }
+                Ok(LrSchedule::Step { every, factor })
+            }
+        }
+    }
+}
+
+impl std::fmt::Display for LrSchedule {
+    /// The form [`LrSchedule::parse`] reads.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            LrSchedule::Constant => write!(f, "constant"),
+            LrSchedule::Cosine => write!(f, "cosine"),
+            LrSchedule::Step { every, factor } => write!(f, "step:{every}:{factor}"),
+        }
+    }
 }
 
 impl Default for TrainConfig {
@@ -80,8 +162,10 @@ impl Default for TrainConfig {
             sigma_px: 1.5,
             peak: 4.0,
             shift_px: 8,
+            shift_sigma_px: 0.0,
             weight_max_penalty: 0.0,
             synops_weight: 0.0,
+            lr_schedule: LrSchedule::Constant,
         }
     }
 }
@@ -625,13 +709,14 @@ impl Trainer {
         let mut adam = Adam::new(self.params.len());
         let mut stats = Vec::new();
         for epoch in 1..=cfg.epochs {
+            let lr = cfg.lr_schedule.lr_at(cfg.lr, epoch, cfg.epochs);
             shuffle(&mut order, &mut rng);
             let mut loss_sum = 0f64;
             let mut batches = 0usize;
             for chunk in order.chunks(cfg.batch) {
                 // Shifts are drawn in sample order, before the parallel part.
                 let input = self.stages[0].input;
-                let shifts = draw_shifts(chunk, train, input, cfg.shift_px, &mut rng);
+                let shifts = draw_shifts(chunk, train, input, cfg, &mut rng);
                 let per: Vec<(f64, Vec<f32>)> = chunk
                     .par_iter()
                     .zip(&shifts)
@@ -664,7 +749,7 @@ impl Trainer {
                         }
                     }
                 }
-                adam.step(&mut self.params, &grad, scale, cfg.lr);
+                adam.step(&mut self.params, &grad, scale, lr);
                 loss_sum += loss / chunk.len() as f64;
                 batches += 1;
             }
@@ -816,26 +901,36 @@ impl Adam {
     }
 }
 
-/// The random translation of each sample of a batch (see [`TrainConfig::shift_px`]), drawn
-/// in sample order from `rng` before any parallel work, within what keeps the target
-/// inside the frame.
+/// The random translation of each sample of a batch (see [`TrainConfig::shift_px`] and
+/// [`TrainConfig::shift_sigma_px`]), drawn in sample order from `rng` before any parallel
+/// work, within what keeps the target inside the frame.
 pub(crate) fn draw_shifts(
     chunk: &[usize],
     train: &[Sample],
     input: Shape,
-    shift_px: usize,
+    cfg: &TrainConfig,
     rng: &mut ChaCha8Rng,
 ) -> Vec<(isize, isize)> {
+    let s = cfg.shift_px.min(1 << 16) as i64;
+    let sigma = cfg.shift_sigma_px as f64;
     chunk
         .iter()
         .map(|&i| {
-            let s = shift_px.min(1 << 16) as i64;
             if s == 0 {
                 return (0, 0);
             }
             let mut d = |t: f32, n: usize| {
                 let p = (t.floor() as i64).clamp(0, n as i64 - 1);
-                rng.random_range(-s.min(p)..=s.min(n as i64 - 1 - p)) as isize
+                let (lo, hi) = (-s.min(p), s.min(n as i64 - 1 - p));
+                if sigma > 0.0 {
+                    // Box-Muller from two uniforms in (0, 1]: one normal deviate per axis.
+                    let u1 = 1.0 - rng.random::<f64>();
+                    let u2 = rng.random::<f64>();
+                    let z = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
+                    ((sigma * z).round() as i64).clamp(lo, hi) as isize
+                } else {
+                    rng.random_range(lo..=hi) as isize
+                }
             };
             let [tx, ty] = train[i].target;
             (d(tx, input.w), d(ty, input.h))
@@ -1124,6 +1219,87 @@ pub fn save_npz(net: &Network, path: &Path) -> Result<(), TrainError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn learning_rate_schedules_scale_each_epoch_and_read_back() {
+        let c = LrSchedule::Constant;
+        assert!((1..=5).all(|e| c.lr_at(2e-3, e, 5) == 2e-3));
+        let s = LrSchedule::parse("step:3:0.5").unwrap();
+        assert_eq!(
+            s,
+            LrSchedule::Step {
+                every: 3,
+                factor: 0.5
+            }
+        );
+        let lrs: Vec<f32> = (1..=7).map(|e| s.lr_at(1.0, e, 7)).collect();
+        assert_eq!(lrs, [1.0, 1.0, 1.0, 0.5, 0.5, 0.5, 0.25]);
+        let cos = LrSchedule::parse("cosine").unwrap();
+        assert_eq!(cos.lr_at(1.0, 1, 4), 1.0);
+        assert!((cos.lr_at(1.0, 3, 4) - 0.5).abs() < 1e-6);
+        // Never 0: the last epoch still learns.
+        assert!(cos.lr_at(1.0, 4, 4) > 0.1 && cos.lr_at(1.0, 4, 4) < 0.2);
+        for sch in [c, s, cos] {
+            assert_eq!(LrSchedule::parse(&sch.to_string()), Ok(sch));
+        }
+        for bad in [
+            "",
+            "step",
+            "step:1",
+            "step:0:0.5",
+            "step:2:0",
+            "step:2:2",
+            "step:1:0.5:1",
+        ] {
+            assert!(LrSchedule::parse(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn normal_shifts_have_the_asked_spread_and_stay_in_bounds() {
+        let shape = Shape::new(1, 64, 64);
+        // One sample in the middle, one near the left edge (x 2.5: at most 2 px left).
+        let train = vec![
+            Sample {
+                input: vec![],
+                target: [32.2, 31.7],
+            },
+            Sample {
+                input: vec![],
+                target: [2.5, 31.7],
+            },
+        ];
+        let cfg = TrainConfig {
+            shift_px: 8,
+            shift_sigma_px: 2.0,
+            ..TrainConfig::default()
+        };
+        let chunk: Vec<usize> = (0..20_000).map(|i| i % 2).collect();
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let d = draw_shifts(&chunk, &train, shape, &cfg, &mut rng);
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        assert_eq!(d, draw_shifts(&chunk, &train, shape, &cfg, &mut rng));
+        let mid: Vec<f64> = d
+            .iter()
+            .step_by(2)
+            .flat_map(|&(x, y)| [x as f64, y as f64])
+            .collect();
+        let mean = mid.iter().sum::<f64>() / mid.len() as f64;
+        let var = mid.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / mid.len() as f64;
+        // Rounding a normal of sd 2 adds about 1/12 to its variance.
+        assert!(mean.abs() < 0.05, "{mean}");
+        assert!((var - (4.0 + 1.0 / 12.0)).abs() < 0.15, "{var}");
+        assert!(d.iter().all(|&(x, y)| x.abs() <= 8 && y.abs() <= 8));
+        assert!(d.iter().skip(1).step_by(2).all(|&(x, _)| x >= -2));
+        assert!(d.iter().skip(1).step_by(2).any(|&(x, _)| x == -2));
+        // The uniform draw (sigma 0) spreads over the whole range.
+        let uni = TrainConfig {
+            shift_sigma_px: 0.0,
+            ..cfg
+        };
+        let d = draw_shifts(&chunk[..2000], &train, shape, &uni, &mut rng);
+        assert!(d.iter().step_by(2).any(|&(x, _)| x == 8) && d.iter().any(|&(x, _)| x == -8));
+    }
 
     #[test]
     fn conv_scatter_equals_gather() {

@@ -18,7 +18,7 @@ use neurochip::trace::truth::gt_beside;
 use neurochip::train::akida::AkidaTrainer;
 use neurochip::train::chip_rule::{ChipEpochStat, ChipLoss, ChipRuleTrainer};
 use neurochip::train::loihi::LoihiTrainer;
-use neurochip::train::{self, EpochStat, TrainConfig, Trainer};
+use neurochip::train::{self, EpochStat, LrSchedule, TrainConfig, Trainer};
 
 /// Arguments of `neurochip train`.
 #[derive(Debug, clap::Args)]
@@ -82,6 +82,12 @@ pub struct TrainArgs {
     /// Adam learning rate.
     #[arg(long, default_value_t = 2e-3)]
     pub lr: f32,
+    /// How the learning rate changes over the epochs: `constant`, `cosine` (half a cosine
+    /// from `--lr` at the first epoch towards 0 after the last) or `step:EVERY:FACTOR`
+    /// (`--lr` times FACTOR every EVERY epochs). Adam's moments carry on across epochs.
+    /// DynapCNN: it applies to both stages.
+    #[arg(long, default_value = "constant", value_parser = LrSchedule::parse)]
+    pub lr_schedule: LrSchedule,
     /// Shuffling (and shift) seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -90,6 +96,11 @@ pub struct TrainArgs {
     /// the ROI follows its own answers (`neurochip track`).
     #[arg(long, default_value_t = 8)]
     pub shift_px: usize,
+    /// Standard deviation of the translation, px: 0 draws it uniformly up to
+    /// `--shift-px`; above 0, normally (rounded, clipped to `--shift-px`): the spread of the
+    /// ROI offsets a closed-loop tracker produces (its own error), see the README.
+    #[arg(long, default_value_t = 0.0)]
+    pub shift_sigma_px: f32,
     /// Weight of the loss term on each layer's largest absolute weight (the paper's weight
     /// normalisation); 0 leaves it out.
     #[arg(long, default_value_t = 0.0)]
@@ -344,6 +355,10 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
         a.synops_weight.is_finite() && a.synops_weight >= 0.0,
         "--synops-weight must be a number >= 0"
     );
+    anyhow::ensure!(
+        a.shift_sigma_px.is_finite() && a.shift_sigma_px >= 0.0,
+        "--shift-sigma-px must be a number >= 0"
+    );
     anyhow::ensure!(a.frames >= 1, "--frames must be at least 1");
     for (what, p) in [("--input", a.input.as_deref()), ("--val", a.val.as_deref())] {
         if let Some(p) = p.filter(|p| p.extension().is_some_and(|e| e.eq_ignore_ascii_case("npy")))
@@ -451,8 +466,10 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
         epochs: a.epochs.unwrap_or(default_epochs),
         batch: a.batch,
         lr: a.lr,
+        lr_schedule: a.lr_schedule,
         seed: a.seed,
         shift_px: a.shift_px,
+        shift_sigma_px: a.shift_sigma_px,
         weight_max_penalty: a.weight_max_penalty,
         synops_weight: a.synops_weight,
         ..TrainConfig::default()
@@ -781,13 +798,30 @@ fn write_model(
     if cfg.synops_weight > 0.0 {
         command += &format!(" --synops-weight {}", cfg.synops_weight);
     }
+    if cfg.shift_sigma_px > 0.0 {
+        command += &format!(" --shift-sigma-px {}", cfg.shift_sigma_px);
+    }
+    let shifts = if cfg.shift_sigma_px > 0.0 {
+        format!(
+            "shifts normal with sd {} px, up to {} px",
+            cfg.shift_sigma_px, cfg.shift_px
+        )
+    } else {
+        format!("shifts up to {} px", cfg.shift_px)
+    };
+    let schedule = if cfg.lr_schedule == LrSchedule::Constant {
+        String::new()
+    } else {
+        command += &format!(" --lr-schedule {}", cfg.lr_schedule);
+        format!(" ({} schedule)", cfg.lr_schedule)
+    };
     let header = format!(
         "{} trained by `{command}`\n\
          ({how}), on {input};\n\
-         one training frame in {every}, {} epochs, batch {}, Adam {}, seed {}, shifts up to {} px;\n\
+         one training frame in {every}, {} epochs, batch {}, Adam {}{schedule}, seed {}, {shifts};\n\
          the epoch with the lowest validation error kept.\n\
          Written by the trainer: edit the trainer, not this file.",
-        net.name, cfg.epochs, cfg.batch, cfg.lr, cfg.seed, cfg.shift_px
+        net.name, cfg.epochs, cfg.batch, cfg.lr, cfg.seed
     );
     // Named as the shipped DynapCNN detector is (`<source>-trained`), so that reports tell
     // the trained model from the random-weight one it came from.

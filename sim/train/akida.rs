@@ -543,10 +543,11 @@ impl AkidaTrainer {
         let mut stats = Vec::new();
         let mut best: Option<(f64, Vec<f32>, Vec<f64>)> = None;
         for epoch in 1..=cfg.epochs {
+            let lr = cfg.lr_schedule.lr_at(cfg.lr, epoch, cfg.epochs);
             shuffle(&mut order, &mut rng);
             let (mut loss_sum, mut batches) = (0f64, 0usize);
             for chunk in order.chunks(cfg.batch) {
-                let shifts = draw_shifts(chunk, train, input, cfg.shift_px, &mut rng);
+                let shifts = draw_shifts(chunk, train, input, cfg, &mut rng);
                 let q = self.quantised();
                 let per: Vec<(f64, Vec<f32>, Vec<f64>)> = chunk
                     .par_iter()
@@ -570,7 +571,7 @@ impl AkidaTrainer {
                     }
                 }
                 self.update_stats(&moments, chunk.len());
-                adam.step(&mut self.params, &grad, 1.0 / chunk.len() as f32, cfg.lr);
+                adam.step(&mut self.params, &grad, 1.0 / chunk.len() as f32, lr);
                 loss_sum += loss / chunk.len() as f64;
                 batches += 1;
             }

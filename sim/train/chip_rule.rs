@@ -436,10 +436,11 @@ impl ChipRuleTrainer {
         let mut best = (0usize, start.val_error_px, self.base.params.clone());
         let mut stats = vec![start];
         for epoch in 1..=cfg.epochs {
+            let lr = cfg.lr_schedule.lr_at(cfg.lr, epoch, cfg.epochs);
             shuffle(&mut order, &mut rng);
             let (mut loss_sum, mut batches) = (0f64, 0usize);
             for chunk in order.chunks(cfg.batch) {
-                let shifts = draw_shifts(chunk, train, input, cfg.shift_px, &mut rng);
+                let shifts = draw_shifts(chunk, train, input, cfg, &mut rng);
                 let hw = self.hw()?;
                 let per: Vec<(f64, Vec<f32>)> = chunk
                     .par_iter()
@@ -458,7 +459,7 @@ impl ChipRuleTrainer {
                     }
                 }
                 let scale = 1.0 / chunk.len() as f32;
-                adam.step(&mut self.base.params, &grad, scale, cfg.lr);
+                adam.step(&mut self.base.params, &grad, scale, lr);
                 loss_sum += loss / chunk.len() as f64;
                 batches += 1;
             }

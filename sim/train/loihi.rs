@@ -794,10 +794,11 @@ impl LoihiTrainer {
         let mut stats = Vec::new();
         let mut best: Option<(f64, Vec<f32>)> = None;
         for epoch in 1..=cfg.epochs {
+            let lr = cfg.lr_schedule.lr_at(cfg.lr, epoch, cfg.epochs);
             shuffle(&mut order, &mut rng);
             let (mut loss_sum, mut batches) = (0f64, 0usize);
             for chunk in order.chunks(cfg.batch) {
-                let shifts = draw_shifts(chunk, train, input, cfg.shift_px, &mut rng);
+                let shifts = draw_shifts(chunk, train, input, cfg, &mut rng);
                 let w = self.forward_weights();
                 let parts: Vec<(f64, Vec<f32>)> = chunk
                     .par_chunks(SUB_BATCH)
@@ -826,7 +827,7 @@ impl LoihiTrainer {
                         *a += b;
                     }
                 }
-                adam.step(&mut self.params, &grad, 1.0 / chunk.len() as f32, cfg.lr);
+                adam.step(&mut self.params, &grad, 1.0 / chunk.len() as f32, lr);
                 loss_sum += loss / chunk.len() as f64;
                 batches += 1;
             }

@@ -372,6 +372,11 @@ fn train_cli_writes_weights_and_checks_them_on_the_chip() {
         (vec!["--weight-max-penalty=nan"], "--weight-max-penalty"),
         (vec!["--synops-weight=nan"], "--synops-weight"),
         (vec!["--synops-weight=-1"], "--synops-weight"),
+        (vec!["--shift-sigma-px=-1"], "--shift-sigma-px"),
+        (vec!["--shift-sigma-px=nan"], "--shift-sigma-px"),
+        (vec!["--lr-schedule", "linear"], "step:EVERY:FACTOR"),
+        (vec!["--lr-schedule", "step:0:0.5"], "step:EVERY:FACTOR"),
+        (vec!["--lr-schedule", "step:2:1.5"], "step:EVERY:FACTOR"),
         (vec!["--input", "x.npy"], "x.npy"),
         (vec!["-o", "/no/such/dir/w.npz"], "/no/such/dir/w.npz"),
     ] {

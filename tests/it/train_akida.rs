@@ -190,6 +190,60 @@ fn qat_learns_and_is_identical_for_any_thread_count() {
 }
 
 #[test]
+fn a_schedule_and_normal_shifts_change_the_training_and_not_its_bits_across_threads() {
+    let (train, val) = (blobs(300, 1), blobs(60, 2));
+    let run = |threads: usize, c: &TrainConfig| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let mut t = AkidaTrainer::new(&blob_net()).unwrap();
+            let stats = t.fit(&train, &val, c, |_| {}).unwrap();
+            (t.params().to_vec(), stats)
+        })
+    };
+    let base = TrainConfig {
+        epochs: 4,
+        batch: 16,
+        lr: 1e-2,
+        shift_px: 3,
+        ..TrainConfig::default()
+    };
+    let tuned = TrainConfig {
+        lr_schedule: neurochip::train::LrSchedule::Cosine,
+        shift_sigma_px: 1.5,
+        ..base.clone()
+    };
+    let bits = |p: &[f32]| p.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+    let (p1, stats) = run(1, &tuned);
+    let (p3, _) = run(3, &tuned);
+    assert_eq!(
+        bits(&p1),
+        bits(&p3),
+        "weights differ between 1 and 3 threads"
+    );
+    assert!(stats[3].loss < stats[0].loss, "{stats:?}");
+    let (pb, _) = run(1, &base);
+    assert_ne!(bits(&p1), bits(&pb));
+    // Each change alone moves the weights too.
+    for one in [
+        TrainConfig {
+            shift_sigma_px: 0.0,
+            ..tuned.clone()
+        },
+        TrainConfig {
+            lr_schedule: neurochip::train::LrSchedule::Constant,
+            ..tuned.clone()
+        },
+    ] {
+        let (p, _) = run(1, &one);
+        assert_ne!(bits(&p), bits(&p1), "{one:?}");
+        assert_ne!(bits(&p), bits(&pb), "{one:?}");
+    }
+}
+
+#[test]
 fn only_akida_chains_train_here() {
     let net = neurochip::model::load(&root().join("models/ball-dynapcnn.toml")).unwrap();
     let e = AkidaTrainer::new(&net).unwrap_err().to_string();
@@ -235,6 +289,31 @@ fn train_cli_for_akida_writes_a_model_the_engine_runs() {
         "weights differ with 1 thread"
     );
     assert_eq!(std::fs::read_to_string(&model).unwrap(), first_model);
+    // Defaults leave the header as it was before the flags existed.
+    assert!(!first_model.contains("--lr-schedule") && !first_model.contains("--shift-sigma-px"));
+    // A schedule and a normal shift: in the JSON and in the header's command.
+    let r = with(&[
+        "--epochs",
+        "2",
+        "-o",
+        o,
+        "--json",
+        "--lr-schedule",
+        "step:1:0.5",
+        "--shift-sigma-px",
+        "1.5",
+    ]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let j: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
+    assert_eq!(j["config"]["shift_sigma_px"], 1.5, "{j}");
+    assert_eq!(j["config"]["lr_schedule"]["kind"], "step", "{j}");
+    assert_eq!(j["config"]["lr_schedule"]["every"], 1, "{j}");
+    let header = std::fs::read_to_string(&model).unwrap();
+    assert!(
+        header.contains("--lr-schedule step:1:0.5") && header.contains("--shift-sigma-px 1.5"),
+        "{header}"
+    );
+    assert_ne!(std::fs::read(&out).unwrap(), first);
 
     // A model the chip rejects: exit 1 before any training (no epoch ran, nothing written).
     let rej = d.join("rej.npz");
