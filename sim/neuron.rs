@@ -197,6 +197,16 @@ impl HwLayer {
         (g * fpg, (g + 1) * fpg)
     }
 
+    /// Akida: the activation of output channel `o` (`None`: the potential passes as it is),
+    /// what [`Self::activate`] applies, for a caller that applies it to a whole channel.
+    #[inline]
+    pub fn activation(&self, o: usize) -> Option<&akida::Activation> {
+        match &self.neuron {
+            HwNeuron::Akida(a) => Some(self.acts.get(o).unwrap_or(a)),
+            _ => None,
+        }
+    }
+
     /// Akida: the activation of output channel `o`, `x` its (pooled) potential.
     #[inline]
     pub fn activate(&self, o: usize, x: i64) -> i64 {
@@ -706,21 +716,65 @@ fn drawn_integers(w: &[f32], fan_in: usize, bits: u32, signed: bool) -> Vec<i32>
     } else {
         ((1i64 << (bits.min(16) - 1)) - 1) as f64
     };
-    w.iter()
-        .map(|&x| {
+    let unsigned = bits <= 1 || !signed;
+    let mut out = vec![0i32; w.len()];
+    // One plain loop per rule (the rule tested once, not per weight).
+    if unsigned {
+        for (o, &x) in out.iter_mut().zip(w) {
             let u = (x as f64 * unit).clamp(-1.0, 1.0);
-            if bits <= 1 || !signed {
-                ((u + 1.0) / 2.0 * wmax).round() as i32
-            } else {
-                (u * wmax).round() as i32
-            }
-        })
-        .collect()
+            *o = round_away((u + 1.0) / 2.0 * wmax);
+        }
+    } else {
+        for (o, &x) in out.iter_mut().zip(w) {
+            let u = (x as f64 * unit).clamp(-1.0, 1.0);
+            *o = round_away(u * wmax);
+        }
+    }
+    out
+}
+
+/// `y.round() as i32` (ties away from zero) for `|y| < 2^31` or NaN (what
+/// [`drawn_integers`] rounds: at most 65535 in magnitude), without the libm call that
+/// `f64::round` is on the baseline x86-64 (a third of an AkidaNet engine's set-up went
+/// there, callgrind): the truncation and the remainder `y - trunc(y)` are exact there.
+#[inline]
+fn round_away(y: f64) -> i32 {
+    let t = y as i32;
+    let d = y - f64::from(t);
+    t + i32::from(d >= 0.5) - i32::from(d <= -0.5)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn round_away_is_f64_round() {
+        let mut ys = vec![
+            0.5,
+            -0.5,
+            1.5,
+            -1.5,
+            2.5,
+            0.49999999999999994,
+            -0.49999999999999994,
+            0.0,
+            -0.0,
+            65535.5,
+            -65535.5,
+            -32767.5,
+            2_147_483_646.5,
+            -2_147_483_647.5,
+            f64::NAN,
+        ];
+        ys.extend((0..40_000).map(|i| (i as f64 - 20_000.0) * 0.25 + 1e-7 * (i % 5) as f64));
+        ys.extend((0..20_000).map(|i| (i as f64 - 10_000.0) * 6.5537 + 0.5));
+        for y in ys {
+            for z in [y, y.next_up(), y.next_down()] {
+                assert_eq!(round_away(z), z.round() as i32, "{z}");
+            }
+        }
+    }
 
     #[test]
     fn round_even_is_round_ties_even() {

@@ -103,6 +103,9 @@ pub(crate) struct PLayer {
     /// slot, as `(end, slot)` in order: the update pass attributes its work to slots a run
     /// at a time instead of looking up each neuron's slot.
     pub runs: Vec<(u32, u32)>,
+    /// Per output channel, the slot holding all its neurons, where slots hold whole
+    /// channels (empty otherwise; see [`Self::channel_slot`]).
+    pub chan_slot: Vec<u32>,
     /// DynapCNN: the chip rule of the layer's neurons, worked out once.
     pub rule: Option<Rule16>,
     /// Loihi: [`HwLayer::lif_bias`] channel-last, as the state (empty: uniform bias).
@@ -129,40 +132,31 @@ impl PLayer {
         let p = hw.out_shape.h * hw.out_shape.w;
         let n = f * p;
         let cin = hw.in_shape.c;
-        let (geo, wt, wf) = match hw.synapses {
+        let (geo, wt, wspan, wf) = match hw.synapses {
             Synapses::Conv {
                 kernel: [kh, kw],
                 stride: [sh, sw],
                 pad: [ph, pw],
-                flip,
+                ..
             } => {
                 // Only the input channels of each output channel's group: dense tables hold
                 // zeros elsewhere (a depthwise layer's C x C pairs would cost C times the
                 // work); compact ones hold the group's channels only. The chip rule's rows
                 // read dense tables.
                 let groups = hw.groups.max(1);
-                let (cpg, fpg) = (cin / groups, (f / groups).max(1));
+                let fpg = (f / groups).max(1);
                 let compact = groups > 1 && arith != Arith::Dynapcnn;
                 let wf = if compact { fpg } else { f };
-                let mut wt = vec![0i32; cin * kh * kw * wf];
-                for o in 0..f {
-                    let g = o / fpg;
-                    let col = if compact { o - g * fpg } else { o };
-                    for c in g * cpg..((g + 1) * cpg).min(cin) {
-                        for ky in 0..kh {
-                            for kx in 0..kw {
-                                let (sy, sx) = if flip {
-                                    (kh - 1 - ky, kw - 1 - kx)
-                                } else {
-                                    (ky, kx)
-                                };
-                                wt[((c * kh + ky) * kw + kx) * wf + col] =
-                                    hw.conv_weight(o, c, sy, sx);
-                            }
-                        }
-                    }
-                }
                 let res = span_residues(kw, sw);
+                // The chip rule reads `wt` itself (its rows follow `for_targets`); the other
+                // arithmetics read only the span table, built straight from the weights.
+                let wt = if arith == Arith::Dynapcnn {
+                    let ident: Vec<usize> = (0..kw).collect();
+                    conv_table(hw, wf, &ident)
+                } else {
+                    Vec::new()
+                };
+                let wspan = conv_table(hw, wf, &span_columns(kw, &res));
                 let geo = Geo::Conv {
                     res,
                     h: hw.in_shape.h,
@@ -176,7 +170,7 @@ impl PLayer {
                     oh: hw.out_shape.h,
                     ow: hw.out_shape.w,
                 };
-                (geo, wt, wf)
+                (geo, wt, wspan, wf)
             }
             Synapses::Linear { .. } => {
                 let nin = hw.in_shape.len();
@@ -187,7 +181,7 @@ impl PLayer {
                     }
                 }
                 let col = (0..nin).map(|i| hw.column_of(i) as u32).collect();
-                (Geo::Linear { col }, wt, f)
+                (Geo::Linear { col }, wt, Vec::new(), f)
             }
         };
         if gl.cores.is_empty() {
@@ -253,14 +247,17 @@ impl PLayer {
             }
         }
         let full = slots.len() == 1 && slots[0].neurons() == n;
-        let wspan = span_weights(&geo, &wt, wf);
+        // What `span_weights` hands out: the span table of a conv, `wt` of a linear layer.
+        let spanw = match geo {
+            Geo::Conv { .. } => &wspan,
+            Geo::Linear { .. } => &wt,
+        };
+        let wmax = spanw.iter().map(|x| x.unsigned_abs()).max().unwrap_or(0);
         let (wt16, wspan16) = if arith == Arith::Dynapcnn {
             (narrow(hw, &wt)?, narrow(hw, &wspan)?)
-        } else if arith != Arith::Loihi && wt.iter().all(|&x| i16::try_from(x).is_ok()) {
+        } else if arith != Arith::Loihi && wmax <= i16::MAX as u32 {
             // (`narrow` cannot fail here.) Not for Loihi: its events are unit spikes, which
             // add the 32-bit weights as they are (the 16-bit tables would never be read).
-            // The span table of a conv (its `wt` twin is not read there), `wt` of a linear
-            // layer: what `span_weights16` hands out.
             match geo {
                 Geo::Conv { .. } => (Vec::new(), narrow(hw, &wspan)?),
                 Geo::Linear { .. } => (narrow(hw, &wt)?, Vec::new()),
@@ -271,7 +268,7 @@ impl PLayer {
         let wmax16 = if wt16.is_empty() && wspan16.is_empty() {
             u32::MAX
         } else {
-            wt.iter().map(|x| x.unsigned_abs()).max().unwrap_or(0)
+            wmax
         };
         let mut pl = PLayer {
             geo,
@@ -301,6 +298,7 @@ impl PLayer {
             fcum: Vec::new(),
             funi: Vec::new(),
             runs: Vec::new(),
+            chan_slot: Vec::new(),
             rf: Vec::new(),
             rf_step: 0,
             grouped: (hw.groups > 1 && matches!(hw.synapses, Synapses::Conv { .. })).then(|| {
@@ -360,7 +358,7 @@ impl PLayer {
             Some(r) if r.1 == s => r.0 = end as u32,
             _ => runs.push((end as u32, s)),
         };
-        match chan_slot {
+        match &chan_slot {
             Some(cs) => {
                 // The channels' runs of one slot, `(end channel, slot)`, repeat at every
                 // position: merged a run at a time, not a neuron at a time.
@@ -384,6 +382,7 @@ impl PLayer {
                 }
             }
         }
+        pl.chan_slot = chan_slot.unwrap_or_default();
         Ok(pl)
     }
 
@@ -447,6 +446,12 @@ impl PLayer {
             }
         };
         (up(s.lo), up(s.hi))
+    }
+
+    /// The slot holding every neuron of output channel `o`, where slots hold whole channels.
+    #[inline]
+    pub fn channel_slot(&self, o: usize) -> Option<usize> {
+        self.chan_slot.get(o).map(|&s| s as usize)
     }
 
     /// Slot holding C-order neuron `i`.
@@ -737,7 +742,68 @@ fn narrow(hw: &HwLayer, w: &[i32]) -> Result<Vec<i16>, EngineError> {
     Ok(out)
 }
 
-/// Conv: `wt` regrouped for [`PLayer::for_spans`]; linear: empty.
+/// Per kernel column `kx`, its column in a row of [`PLayer::wspan`] (see
+/// [`span_residues`]): the taps of residue `r` from the largest down.
+fn span_columns(kw: usize, res: &[(usize, usize)]) -> Vec<usize> {
+    let sw = res.len();
+    (0..kw)
+        .map(|kx| {
+            let (start, last) = res[kx % sw];
+            start + (last - kx) / sw
+        })
+        .collect()
+}
+
+/// A conv layer's weights as a `[c][ky][column][wf]` table, tap `kx` of a kernel row in
+/// column `cols[kx]` (identity: [`PLayer::wt`]; [`span_columns`]: [`PLayer::wspan`]), in one
+/// pass over the stored weights `[o][c / groups][ky][kx]`: `wf` is `f`, or a group's
+/// channels where the table is compact (zeros between groups in a dense one).
+fn conv_table(hw: &HwLayer, wf: usize, cols: &[usize]) -> Vec<i32> {
+    let Synapses::Conv {
+        kernel: [kh, kw],
+        flip,
+        ..
+    } = hw.synapses
+    else {
+        return Vec::new();
+    };
+    let (cin, f) = (hw.in_shape.c, hw.out_shape.c);
+    let groups = hw.groups.max(1);
+    let (cpg, fpg) = (cin / groups, (f / groups).max(1));
+    let mut t = vec![0i32; cin * kh * kw * wf];
+    let kk = kh * kw;
+    // The table offset of each stored tap `(sy, sx)` within one input channel's block.
+    let tap: Vec<usize> = (0..kk)
+        .map(|i| {
+            let (sy, sx) = (i / kw, i % kw);
+            let (ky, kx) = if flip {
+                (kh - 1 - sy, kw - 1 - sx)
+            } else {
+                (sy, sx)
+            };
+            (ky * kw + cols[kx]) * wf
+        })
+        .collect();
+    // ... and of each stored weight of one output channel, from its group's first channel.
+    let offs: Vec<usize> = (0..cpg * kk)
+        .map(|j| (j / kk) * kk * wf + tap[j % kk])
+        .collect();
+    for (o, wo) in hw.weight.chunks_exact(cpg * kk).enumerate().take(f) {
+        let g = o / fpg;
+        let col = if wf == f { o } else { o - g * fpg };
+        let base = g * cpg * kk * wf + col;
+        // Input channels past `cin` (a group cut short) have no weights.
+        let take = (((g + 1) * cpg).min(cin)).saturating_sub(g * cpg) * kk;
+        for (&w, &off) in wo.iter().zip(&offs).take(take) {
+            t[base + off] = w;
+        }
+    }
+    t
+}
+
+/// Conv: `wt` regrouped for [`PLayer::for_spans`]; linear: empty (what [`conv_table`] builds
+/// directly, kept as its reference).
+#[cfg(test)]
 fn span_weights(geo: &Geo, wt: &[i32], f: usize) -> Vec<i32> {
     let Geo::Conv { kw, sw, res, .. } = geo else {
         return Vec::new();
@@ -810,12 +876,102 @@ mod tests {
             fcum: Vec::new(),
             funi: Vec::new(),
             runs: Vec::new(),
+            chan_slot: Vec::new(),
             rf: Vec::new(),
             rf_step: 0,
             grouped: None,
         };
         pl.set_receptive_fields(cin * h * w);
         pl
+    }
+
+    /// `conv_table` equals the tables it replaced: `wt` tap by tap through
+    /// [`HwLayer::conv_weight`] (dense or compact per group, flipped or not), and `wspan` as
+    /// `span_weights` regroups that `wt`.
+    #[test]
+    fn conv_tables_in_one_pass_equal_the_tap_by_tap_ones() {
+        let cases = [
+            // (cin, f, groups, (kh, kw), (sh, sw), flip, compact)
+            (3, 4, 1, (3, 3), (2, 2), true, false),
+            (6, 6, 6, (3, 3), (1, 1), true, true),
+            (6, 6, 6, (3, 3), (2, 2), false, false),
+            (4, 8, 2, (5, 2), (1, 2), false, true),
+            (8, 4, 4, (1, 4), (1, 3), true, true),
+            (5, 7, 1, (1, 1), (1, 1), false, false),
+        ];
+        for (cin, f, groups, (kh, kw), (sh, sw), flip, compact) in cases {
+            let cpg = cin / groups;
+            let weight: Vec<i32> = (0..f * cpg * kh * kw)
+                .map(|i| (i as i32 * 29 % 97) - 48)
+                .collect();
+            let hw = HwLayer {
+                name: "t".into(),
+                layers: vec![0],
+                inputs: Vec::new(),
+                outputs: Vec::new(),
+                in_shape: Shape::new(cin, 9, 9),
+                out_shape: Shape::new(f, 5, 5),
+                post_shape: Shape::new(f, 5, 5),
+                synapses: Synapses::Conv {
+                    kernel: [kh, kw],
+                    stride: [sh, sw],
+                    pad: [0, 0],
+                    flip,
+                },
+                pool: None,
+                weight,
+                bias: vec![0; f],
+                groups,
+                acts: Vec::new(),
+                lif_bias: Vec::new(),
+                neuron: HwNeuron::None,
+                scale: 1.0,
+            };
+            let fpg = f / groups;
+            let wf = if compact { fpg } else { f };
+            let mut want = vec![0i32; cin * kh * kw * wf];
+            for o in 0..f {
+                let g = o / fpg;
+                let col = if compact { o - g * fpg } else { o };
+                for c in 0..cin {
+                    if compact && c / cpg != g {
+                        continue;
+                    }
+                    for ky in 0..kh {
+                        for kx in 0..kw {
+                            let (sy, sx) = if flip {
+                                (kh - 1 - ky, kw - 1 - kx)
+                            } else {
+                                (ky, kx)
+                            };
+                            want[((c * kh + ky) * kw + kx) * wf + col] =
+                                hw.conv_weight(o, c, sy, sx);
+                        }
+                    }
+                }
+            }
+            let ident: Vec<usize> = (0..kw).collect();
+            assert_eq!(conv_table(&hw, wf, &ident), want, "wt {cin} {f} {groups}");
+            let res = span_residues(kw, sw);
+            let geo = Geo::Conv {
+                h: 9,
+                w: 9,
+                kh,
+                kw,
+                sh,
+                sw,
+                ph: 0,
+                pw: 0,
+                oh: 5,
+                ow: 5,
+                res: res.clone(),
+            };
+            assert_eq!(
+                conv_table(&hw, wf, &span_columns(kw, &res)),
+                span_weights(&geo, &want, wf),
+                "wspan {cin} {f} {groups}"
+            );
+        }
     }
 
     #[test]

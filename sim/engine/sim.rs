@@ -106,8 +106,14 @@ impl LayerState {
         // Slack for the last block of a row (see `Rule16::row`).
         zeroed(&mut self.v16, if chip { n + LANES } else { 0 });
         zeroed(&mut self.u, on(arith == Arith::Loihi));
-        zeroed(&mut self.pot, on(arith == Arith::Akida));
-        let kept = !chip || traces;
+        // Akida's potentials are kept where a trace reads them or a pool reads them more
+        // than once; elsewhere the update pass reads the accumulator directly. Its output
+        // sums likewise only where they are read (traces, the network's output).
+        zeroed(
+            &mut self.pot,
+            on(arith == Arith::Akida && (traces || hw.pool.is_some())),
+        );
+        let kept = (!chip && arith != Arith::Akida) || traces;
         zeroed(&mut self.spikes, on(arith != Arith::Akida && kept));
         zeroed(
             &mut self.out_sum,
@@ -941,11 +947,20 @@ impl<'a> Sim<'a> {
             .sum();
         let targeted = eng.targeted;
         let counts = self.counts_as_events();
+        // Each slot's events, in `out`'s order, in one pass over it. From the pool: a batch
+        // is returned to it once served, so fresh vectors here would grow it every send.
+        let mut per: Vec<Vec<Msg>> = (0..nslots)
+            .map(|_| self.pool.pop().unwrap_or_default())
+            .collect();
+        if let [only] = per.as_mut_slice() {
+            only.extend(out.iter().map(|e| (e.0, e.1)));
+        } else {
+            for e in &out {
+                per[e.2 as usize].push((e.0, e.1));
+            }
+        }
         for (s, (&slot, &nspk)) in p.slots.iter().zip(&slot_spikes).enumerate() {
-            // From the pool: the batch is returned to it once served, so a fresh vector
-            // here would grow the pool by one every send.
-            let mut mine: Vec<Msg> = self.pool.pop().unwrap_or_default();
-            mine.extend(out.iter().filter(|e| e.2 as usize == s).map(|e| (e.0, e.1)));
+            let mine = std::mem::take(&mut per[s]);
             let packets = if counts {
                 mine.iter().map(|e| e.1.max(0) as u64).sum()
             } else {

@@ -10,7 +10,19 @@ pub struct Activation {
     pub step_b: i64,
     /// `16 * threshold`.
     pub thr16: f64,
+    /// Whether [`Self::thr16`] is an integer (worked out once: `f64::fract` is a libm call
+    /// on the baseline x86-64, once per neuron update otherwise).
+    int_thr: bool,
+    /// The output is 0 for every potential in `DOMAIN` below this one ...
+    lo: i64,
+    /// ... and the largest output for every potential in `DOMAIN` from this one on (the
+    /// formula is monotone in the potential), so that only potentials in between divide.
+    hi: i64,
 }
+
+/// Potentials whose outputs [`Activation::apply`] reads from the bounds `lo` / `hi`; outside
+/// it (far beyond any layer's sums) it computes the formula.
+const DOMAIN: std::ops::RangeInclusive<i64> = -(1 << 48)..=(1 << 48);
 
 impl Activation {
     /// Derives the integer step from `act_step` and checks the widths.
@@ -24,11 +36,42 @@ impl Activation {
                 "act_step = {act_step} gives the integer step floor(16 * act_step) = {s}; it must be at least 1"
             ));
         }
-        Ok(Activation {
+        let thr16 = 16.0 * threshold;
+        let mut a = Activation {
             act_bits,
             step_b: (s as i64) << (4 - act_bits),
-            thr16: 16.0 * threshold,
-        })
+            thr16,
+            int_thr: thr16.fract() == 0.0,
+            lo: *DOMAIN.start(),
+            hi: DOMAIN.end() + 1,
+        };
+        a.lo = a.first_at_least(1);
+        a.hi = a.first_at_least(a.max_out());
+        Ok(a)
+    }
+
+    /// The smallest potential in [`DOMAIN`] whose output is at least `k` (one past its end if
+    /// none): a bisection over [`Self::formula`], which never decreases as the potential
+    /// grows (`16 p - thr16`, its division by `S_b > 0`, the ceiling and the clip are each
+    /// monotone, also as rounded in `f64`).
+    fn first_at_least(&self, k: i64) -> i64 {
+        let (mut lo, mut hi) = (*DOMAIN.start(), *DOMAIN.end());
+        if self.formula(hi) < k {
+            return hi + 1;
+        }
+        if self.formula(lo) >= k {
+            return lo;
+        }
+        // formula(lo) < k <= formula(hi)
+        while hi - lo > 1 {
+            let mid = lo + (hi - lo) / 2;
+            if self.formula(mid) >= k {
+                hi = mid;
+            } else {
+                lo = mid;
+            }
+        }
+        hi
     }
 
     /// Largest output value.
@@ -39,7 +82,23 @@ impl Activation {
     /// `clip(ceil(16 * (p - threshold) / S_b), 0, 2^act_bits - 1)`.
     #[inline]
     pub fn apply(&self, p: i64) -> i64 {
-        let q = if self.thr16.fract() == 0.0 {
+        if DOMAIN.contains(&p) {
+            // Most potentials sit below the threshold or above the top step: decided by
+            // two comparisons, the same outputs as the formula (see `first_at_least`).
+            if p < self.lo {
+                return 0;
+            }
+            if p >= self.hi {
+                return self.max_out();
+            }
+        }
+        self.formula(p)
+    }
+
+    /// [`Self::apply`]'s formula, computed.
+    #[inline]
+    fn formula(&self, p: i64) -> i64 {
+        let q = if self.int_thr {
             // Integer threshold: exact integer ceiling division.
             // The clip decided without a division where it can be (most potentials sit
             // below the threshold or above the top step); the ceiling of a positive
@@ -93,6 +152,35 @@ mod tests {
         assert!(Activation::new(4, 0.03, 0.0).is_err());
         // 1 bit: S_b = S * 8.
         assert_eq!(Activation::new(1, 1.0, 0.0).unwrap().step_b, 128);
+    }
+
+    /// The bounds `lo` / `hi` give the formula's own outputs: at, next to and between
+    /// them, for integer and fractional thresholds, every width and steps from the smallest
+    /// up, and at the ends of `DOMAIN` and beyond it.
+    #[test]
+    fn bounded_clip_equals_the_formula() {
+        let thresholds = [0.0, 3.0, -7.0, 0.5, 0.3, -2.7, 1e-9, 12345.678, 1e12, -1e12];
+        for bits in 1..=4 {
+            for step in [0.0625, 0.1, 1.0, 2.5, 3.3, 100.0, 7e5] {
+                for thr in thresholds {
+                    let a = Activation::new(bits, step, thr).unwrap();
+                    let mut ps: Vec<i64> = (-300..300).collect();
+                    for b in [a.lo, a.hi, *DOMAIN.start(), *DOMAIN.end(), 0] {
+                        ps.extend((-3..=3).map(|d| b.saturating_add(d)));
+                    }
+                    ps.extend([i64::MIN / 32, i64::MAX / 32, (thr * 1.7) as i64]);
+                    ps.extend((0..200).map(|i| (a.lo + a.hi) / 2 + i * 37 - 3700));
+                    for p in ps {
+                        assert_eq!(
+                            a.apply(p),
+                            a.formula(p),
+                            "bits {bits} step {step} thr {thr} p {p}"
+                        );
+                    }
+                    assert!(a.lo <= a.hi, "bits {bits} step {step} thr {thr}");
+                }
+            }
+        }
     }
 
     #[test]

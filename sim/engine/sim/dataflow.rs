@@ -124,7 +124,7 @@ pub(super) fn if_pass(
 }
 
 /// Akida's update of a layer: potentials, then pooling and the activation; non-zero
-/// activations go to `out` as `(post-pool index, value, slot)`.
+/// activations go to `out` as `(post-pool index, value, slot)`, channel by channel.
 pub(super) fn akida_pass(
     hw: &HwLayer,
     p: &PLayer,
@@ -133,6 +133,37 @@ pub(super) fn akida_pass(
     slot_spikes: &mut [u64],
 ) {
     let (f, np) = (p.f, p.p);
+    let (ph, pw) = (hw.post_shape.h, hw.post_shape.w);
+    let ow = hw.out_shape.w;
+    let plain = hw.pool.is_none() && ph * pw == np;
+    if plain && st.pot.is_empty() {
+        // No pool and no trace: each potential is read once, straight from the
+        // accumulator, with the channel's activation, bias and slot looked up once.
+        for o in 0..f {
+            let act = hw.activation(o);
+            let b = hw.bias[o] as i64;
+            let sl0 = p.channel_slot(o);
+            let base = o * np;
+            for pos in 0..np {
+                let x = std::mem::take(&mut st.acc[pos * f + o]);
+                let a = act.map_or(x as i64 + b, |c| c.apply(x as i64 + b));
+                let qq = base + pos;
+                if let Some(s) = st.out_sum.get_mut(qq) {
+                    *s += a;
+                }
+                if a != 0 {
+                    let sl = sl0.unwrap_or_else(|| p.slot_of(qq));
+                    slot_spikes[sl] += 1;
+                    out.push((
+                        qq as u32,
+                        a.clamp(i32::MIN as i64, i32::MAX as i64) as i32,
+                        sl as u32,
+                    ));
+                }
+            }
+        }
+        return;
+    }
     for pos in 0..np {
         for o in 0..f {
             let q = pos * f + o;
@@ -140,9 +171,9 @@ pub(super) fn akida_pass(
             st.acc[q] = 0;
         }
     }
-    let (ph, pw) = (hw.post_shape.h, hw.post_shape.w);
-    let ow = hw.out_shape.w;
     for o in 0..f {
+        let act = hw.activation(o);
+        let sl0 = p.channel_slot(o);
         for py in 0..ph {
             for px in 0..pw {
                 let (val, first) = match &hw.pool {
@@ -175,11 +206,13 @@ pub(super) fn akida_pass(
                 if first == usize::MAX {
                     continue;
                 }
-                let a = hw.activate(o, val);
+                let a = act.map_or(val, |c| c.apply(val));
                 let qq = (o * ph + py) * pw + px;
-                st.out_sum[qq] += a;
+                if let Some(s) = st.out_sum.get_mut(qq) {
+                    *s += a;
+                }
                 if a != 0 {
-                    let sl = p.slot_of(o * np + first);
+                    let sl = sl0.unwrap_or_else(|| p.slot_of(o * np + first));
                     slot_spikes[sl] += 1;
                     out.push((
                         qq as u32,
