@@ -122,9 +122,18 @@ impl Reach {
         }
         let mut tab = Vec::with_capacity(per * nslots);
         for idx in 0..per {
+            let (_, n, _, rows, _, _) = p.spans(idx);
             for s in 0..nslots {
-                let mut reach = 0;
-                p.for_spans(idx, |pos, n, _| reach += p.reach(s, pos, n));
+                // A slot of whole channels: its channels at every position reached (the walk's
+                // sum, without the walk).
+                let reach = match p.uniform_range(s) {
+                    Some((f0, f1)) => n * rows * (f1 - f0),
+                    None => {
+                        let mut reach = 0;
+                        p.for_spans(idx, |pos, n, _| reach += p.reach(s, pos, n));
+                        reach
+                    }
+                };
                 let reads = match words {
                     Some(w) if reach > 0 => w(reach as u64) + 1,
                     _ => 0,

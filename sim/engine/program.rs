@@ -116,8 +116,14 @@ pub(crate) struct PLayer {
     pub post_off: Vec<u32>,
     /// See [`Self::post_off`].
     pub post_tg: Vec<u32>,
-    /// Conv: per input position (C order), the output rows an event there reaches.
+    /// Conv: per input position of one channel (`h * w` of them), the output rows an event
+    /// there reaches, the weight offset for channel 0 (see [`Self::rf_at`]).
     pub rf: Vec<Rf>,
+    /// Conv: an input index's channel and position within it, `idx / (h * w)` and the
+    /// remainder, without a division per event.
+    pub rf_div: DivBy,
+    /// Conv: the weight offset of one input channel to the next, `kh * kw * wf`.
+    pub rf_chan: usize,
     /// Conv: weight offset from one reached output row to the next, `sh * kw * f`.
     pub rf_step: usize,
     /// Grouped conv: `(input channels per group, output channels per group, input positions
@@ -300,6 +306,8 @@ impl PLayer {
             runs: Vec::new(),
             chan_slot: Vec::new(),
             rf: Vec::new(),
+            rf_div: DivBy::new(1),
+            rf_chan: 0,
             rf_step: 0,
             grouped: (hw.groups > 1 && matches!(hw.synapses, Synapses::Conv { .. })).then(|| {
                 (
@@ -502,10 +510,35 @@ impl PLayer {
 
     /// Tabulates [`Self::rf`] for `nin` input positions.
     fn set_receptive_fields(&mut self, nin: usize) {
-        if let Geo::Conv { sh, kw, .. } = self.geo {
+        if let Geo::Conv {
+            h, w, kh, sh, kw, ..
+        } = self.geo
+        {
             self.rf_step = sh * kw * self.wf;
+            self.rf_chan = kh * kw * self.wf;
+            self.rf_div = DivBy::new(h * w);
         }
         self.rf = receptive_fields(self, nin);
+    }
+
+    /// Conv: [`Self::rf`]'s entry for input index `idx` (any channel): the entry of its
+    /// position, the weight offset moved to its channel's kernels.
+    #[inline]
+    pub fn rf_at(&self, idx: usize) -> Rf {
+        self.rf_chan_at(idx).1
+    }
+
+    /// [`Self::rf_at`] with the input channel of `idx`.
+    #[inline]
+    pub fn rf_chan_at(&self, idx: usize) -> (usize, Rf) {
+        let (c, i) = self.rf_div.div_rem(idx);
+        let r = self.rf[i];
+        let w = if r.rows == 0 {
+            r.w
+        } else {
+            r.w + (c * self.rf_chan) as u32
+        };
+        (c, Rf { w, ..r })
     }
 
     /// The weights [`Self::for_spans`] offsets point into.
@@ -553,7 +586,7 @@ impl PLayer {
     pub fn spans(&self, idx: usize) -> (usize, usize, usize, usize, usize, usize) {
         match &self.geo {
             Geo::Conv { ow, .. } => {
-                let r = self.rf[idx];
+                let r = self.rf_at(idx);
                 let (pos, n, w, rows) =
                     (r.pos as usize, r.n as usize, r.w as usize, r.rows as usize);
                 (pos, n, w, rows, *ow, self.rf_step)
@@ -562,7 +595,31 @@ impl PLayer {
         }
     }
 
-    /// [`Self::for_spans`] computed from the geometry (what [`Self::rf`] tabulates).
+    /// A convolution's position step (`ow`) and weight step ([`Self::rf_step`]) of one
+    /// reached row to the next, as [`Self::spans`] reads them with [`Self::rf_at`]: for a
+    /// loop over many events that looks the geometry up once. `None` for linear layers.
+    #[inline]
+    pub fn conv_spans(&self) -> Option<(usize, usize)> {
+        match self.geo {
+            Geo::Conv { ow, .. } => Some((ow, self.rf_step)),
+            Geo::Linear { .. } => None,
+        }
+    }
+
+    /// The largest event magnitude whose products with every weight are exact in 16 bits
+    /// (`|val| * wmax16 <= i16::MAX`, see [`Self::wmax16`]); `None` without 16-bit tables.
+    #[inline]
+    pub fn val_max16(&self) -> Option<u32> {
+        match self.wmax16 {
+            u32::MAX => None,
+            0 => Some(u32::MAX),
+            w => Some(i16::MAX as u32 / w),
+        }
+    }
+
+    /// [`Self::for_spans`] computed from the geometry (what [`Self::rf`] tabulates, checked
+    /// against it in the tests).
+    #[cfg(test)]
     fn spans_calc(&self, idx: usize, mut visit: impl FnMut(usize, usize, usize)) {
         match &self.geo {
             Geo::Conv {
@@ -666,46 +723,107 @@ impl Geo {
 /// further; weights at `w`, each next row [`PLayer::rf_step`] lower (one kernel row up).
 #[derive(Debug, Clone, Copy, Default)]
 pub(crate) struct Rf {
-    pos: u32,
-    n: u32,
-    w: u32,
-    rows: u32,
+    pub pos: u32,
+    pub n: u32,
+    pub w: u32,
+    pub rows: u32,
 }
 
-/// [`PLayer::rf`] for `nin` input positions (empty for linear layers).
+/// [`PLayer::rf`] for a layer of `nin` inputs (empty for linear layers).
 ///
 /// An event's spans depend on its channel only through the weight offset, which moves by
-/// one channel's kernel (`kh * kw * f`) per channel: the spans of channel 0's positions are
-/// worked out once and shifted for the others (the table of [`PLayer::spans_calc`] at every
-/// position, without a division per position).
+/// one channel's kernel (`kh * kw * wf`) per channel: the spans of channel 0's positions are
+/// worked out once and shifted for the others as they are looked up ([`PLayer::rf_at`]; a
+/// table over every channel was 2 M entries, 34 MB, for AkidaNet 0.5/224).
 fn receptive_fields(pl: &PLayer, nin: usize) -> Vec<Rf> {
-    let &Geo::Conv { h, w, kh, kw, .. } = &pl.geo else {
+    let &Geo::Conv {
+        h,
+        w,
+        kh,
+        kw,
+        sh,
+        sw,
+        ph,
+        pw,
+        oh,
+        ow,
+        ref res,
+    } = &pl.geo
+    else {
         return Vec::new();
     };
-    let hw = h * w;
-    let first: Vec<Rf> = (0..hw.min(nin))
-        .map(|idx| {
-            let mut r = Rf::default();
-            pl.spans_calc(idx, |pos, n, w| {
-                if r.rows == 0 {
-                    (r.pos, r.n, r.w) = (pos as u32, n as u32, w as u32);
-                }
-                r.rows += 1;
-            });
-            r
+    // The reach is separable: the rows an input row meets (and the kernel row of the first)
+    // depend on `y` only, the columns (and the regrouped tap of the first) on `x` only, as
+    // `Geo::reach` and `PLayer::spans_calc` work them out; `h + w` of those, then one entry
+    // per position, instead of the whole walk per position.
+    let ys: Vec<Option<(usize, usize, usize)>> = (0..h)
+        .map(|y| {
+            let t = y + ph;
+            let lo = (t + 1).saturating_sub(kh).div_ceil(sh);
+            let hi = (t / sh + 1).min(oh);
+            (lo < hi).then(|| (lo, hi - lo, t - lo * sh))
         })
         .collect();
-    let step = (kh * kw * pl.wf) as u32;
-    let mut rf = Vec::with_capacity(nin);
-    for c in 0..nin.div_ceil(hw.max(1)) {
-        let take = (nin - c * hw).min(hw);
-        let shift = c as u32 * step;
-        rf.extend(first[..take].iter().map(|r| Rf {
-            w: if r.rows == 0 { r.w } else { r.w + shift },
-            ..*r
-        }));
+    let xs: Vec<Option<(usize, usize, usize)>> = (0..w)
+        .map(|x| {
+            let u = x + pw;
+            let lo = (u + 1).saturating_sub(kw).div_ceil(sw);
+            let hi = (u / sw + 1).min(ow);
+            (lo < hi).then(|| {
+                let kx0 = u - lo * sw;
+                let (start, last) = res[kx0 % sw];
+                (lo, hi - lo, start + (last - kx0) / sw)
+            })
+        })
+        .collect();
+    let wf = pl.wf;
+    let mut rf = Vec::with_capacity((h * w).min(nin));
+    for y in ys {
+        for &x in &xs {
+            rf.push(match (y, x) {
+                (Some((oy, rows, ky)), Some((ox, n, col))) => Rf {
+                    pos: (oy * ow + ox) as u32,
+                    n: n as u32,
+                    w: ((ky * kw + col) * wf) as u32,
+                    rows: rows as u32,
+                },
+                _ => Rf::default(),
+            });
+        }
     }
+    rf.truncate(nin);
     rf
+}
+
+/// Quotient and remainder by a divisor fixed per layer, for 32-bit numerators (event
+/// indices): Lemire's fastdiv, `q = (M * n) >> 64` with `M = ceil(2^64 / d)`, exact for
+/// every `n, d < 2^32`; a multiplication per event instead of a division.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct DivBy {
+    d: u64,
+    m: u64,
+}
+
+impl DivBy {
+    /// Division by `d` (at least 1, below 2^32).
+    pub fn new(d: usize) -> DivBy {
+        let d = d.max(1) as u64;
+        DivBy {
+            d,
+            // `u64::MAX / d + 1` is `ceil(2^64 / d)`; it wraps to 0 for `d = 1` only.
+            m: (u64::MAX / d).wrapping_add(1),
+        }
+    }
+
+    /// `(n / d, n % d)` for `n < 2^32`.
+    #[inline]
+    pub fn div_rem(self, n: usize) -> (usize, usize) {
+        if self.d == 1 {
+            return (n, 0);
+        }
+        let q = ((u128::from(self.m) * n as u128) >> 64) as u64;
+        (q as usize, n - (q * self.d) as usize)
+    }
 }
 
 /// Per residue `r < sw` of `kx mod sw`: `(first column in a regrouped kernel row, largest kx)`
@@ -728,9 +846,11 @@ fn span_residues(kw: usize, sw: usize) -> Vec<(usize, usize)> {
 ///
 /// [`Rule16::row`]: crate::neuron::dynapcnn::Rule16::row
 fn narrow(hw: &HwLayer, w: &[i32]) -> Result<Vec<i16>, EngineError> {
-    // Checked first, then converted in a plain loop: collecting `Result`s one weight at a
-    // time cost a tenth of an AkidaNet engine's set-up (callgrind).
-    if let Some(x) = w.iter().find(|&&x| i16::try_from(x).is_err()) {
+    // Checked first (a reduction without an early exit, which vectorises), then converted
+    // in a plain loop: collecting `Result`s one weight at a time cost a tenth of an AkidaNet
+    // engine's set-up (callgrind).
+    let bad = w.iter().fold(false, |b, &x| b | (i32::from(x as i16) != x));
+    if let Some(x) = w.iter().find(|&&x| bad && i16::try_from(x).is_err()) {
         return Err(EngineError::Layout(format!(
             "hardware layer `{}`: weight {x} does not fit the 16-bit state",
             hw.name
@@ -878,6 +998,8 @@ mod tests {
             runs: Vec::new(),
             chan_slot: Vec::new(),
             rf: Vec::new(),
+            rf_div: DivBy::new(1),
+            rf_chan: 0,
             rf_step: 0,
             grouped: None,
         };
@@ -976,7 +1098,19 @@ mod tests {
 
     #[test]
     fn receptive_fields_shifted_per_channel_equal_the_direct_table() {
-        for (k, st, pad) in [((3, 3), (2, 2), (1, 1)), ((5, 2), (1, 2), (2, 0))] {
+        let cases = [
+            ((3, 3), (2, 2), (1, 1)),
+            ((5, 2), (1, 2), (2, 0)),
+            ((5, 5), (2, 2), (0, 0)),
+            ((3, 3), (1, 1), (0, 0)),
+            ((3, 2), (1, 2), (1, 1)),
+            ((4, 5), (3, 3), (2, 1)),
+            ((2, 2), (3, 3), (0, 0)),
+            ((1, 4), (1, 4), (0, 3)),
+            ((1, 1), (1, 1), (0, 0)),
+            ((7, 7), (1, 1), (3, 3)),
+        ];
+        for (k, st, pad) in cases {
             let pl = conv(3, (7, 6), k, st, pad, 4);
             let direct: Vec<(u32, u32, u32, u32)> = (0..3 * 7 * 6)
                 .map(|idx| {
@@ -990,9 +1124,42 @@ mod tests {
                     r
                 })
                 .collect();
-            let table: Vec<(u32, u32, u32, u32)> =
-                pl.rf.iter().map(|r| (r.pos, r.n, r.w, r.rows)).collect();
+            let table: Vec<(u32, u32, u32, u32)> = (0..3 * 7 * 6)
+                .map(|idx| pl.rf_at(idx))
+                .map(|r| (r.pos, r.n, r.w, r.rows))
+                .collect();
             assert_eq!(table, direct, "k {k:?} s {st:?} pad {pad:?}");
+        }
+    }
+
+    /// `DivBy` equals `/` and `%`: small divisors, powers of two and their neighbours, the
+    /// largest ones, over numerators at the ends of the 32-bit range and near multiples.
+    #[test]
+    fn fast_division_equals_the_division() {
+        let mut ds: Vec<u64> = (1..300).collect();
+        for k in 1..32 {
+            ds.extend([(1u64 << k) - 1, 1 << k, (1 << k) + 1]);
+        }
+        ds.extend([12544, 50176, 3136, 784, 196, 49, u32::MAX as u64]);
+        for d in ds {
+            let dv = DivBy::new(d as usize);
+            let mut ns: Vec<u64> = (0..200).collect();
+            ns.extend([u32::MAX as u64, u32::MAX as u64 - 1, 1 << 31]);
+            for m in [1u64, 2, 3, 1000, 65_537, (u32::MAX as u64) / d] {
+                let b = m.saturating_mul(d);
+                ns.extend(
+                    [b.saturating_sub(1), b, b + 1]
+                        .into_iter()
+                        .filter(|&n| n <= u32::MAX as u64),
+                );
+            }
+            for n in ns {
+                assert_eq!(
+                    dv.div_rem(n as usize),
+                    ((n / d) as usize, (n % d) as usize),
+                    "{n} / {d}"
+                );
+            }
         }
     }
 

@@ -95,6 +95,22 @@ impl Activation {
         self.formula(p)
     }
 
+    /// Whether [`Self::apply`] gives 0 for `p` by its first test alone (most potentials of a
+    /// layer sit below the threshold): for a caller that skips those neurons outright.
+    #[inline]
+    pub fn below(&self, p: i64) -> bool {
+        p < self.lo && p >= *DOMAIN.start()
+    }
+
+    /// [`Self::apply`] for a potential that [`Self::below`] has passed.
+    #[inline]
+    pub fn apply_above(&self, p: i64) -> i64 {
+        if p >= self.hi && p <= *DOMAIN.end() {
+            return self.max_out();
+        }
+        self.formula(p)
+    }
+
     /// [`Self::apply`]'s formula, computed.
     #[inline]
     fn formula(&self, p: i64) -> i64 {
@@ -171,11 +187,14 @@ mod tests {
                     ps.extend([i64::MIN / 32, i64::MAX / 32, (thr * 1.7) as i64]);
                     ps.extend((0..200).map(|i| (a.lo + a.hi) / 2 + i * 37 - 3700));
                     for p in ps {
-                        assert_eq!(
-                            a.apply(p),
-                            a.formula(p),
-                            "bits {bits} step {step} thr {thr} p {p}"
-                        );
+                        let want = a.formula(p);
+                        let at = format!("bits {bits} step {step} thr {thr} p {p}");
+                        assert_eq!(a.apply(p), want, "{at}");
+                        if a.below(p) {
+                            assert_eq!(want, 0, "{at}");
+                        } else {
+                            assert_eq!(a.apply_above(p), want, "{at}");
+                        }
                     }
                     assert!(a.lo <= a.hi, "bits {bits} step {step} thr {thr}");
                 }

@@ -254,6 +254,27 @@ fn accumulate(p: &PLayer, acc: &mut [i32], events: &[Msg]) {
 #[inline(always)]
 fn accumulate_with(k: impl Row16, p: &PLayer, acc: &mut [i32], events: &[Msg]) {
     let f = p.f;
+    if let (Some((cpg, 1, _)), Some((ow, step)), 1) = (p.grouped, p.conv_spans(), p.wf) {
+        // Depthwise-like (one output channel per group, compact tables): an event adds its
+        // channel's kernel taps to one neuron per reached position, with the channel and
+        // the rows looked up once per event.
+        let ws = p.span_weights();
+        for &(idx, val) in events {
+            let (c, r) = p.rf_chan_at(idx as usize);
+            let o = if cpg == 1 { c } else { c / cpg };
+            let n = r.n as usize;
+            let (mut q, mut w0) = (r.pos as usize * f + o, r.w as usize);
+            for _ in 0..r.rows {
+                for (k, &w) in ws[w0..w0 + n].iter().enumerate() {
+                    let a = &mut acc[q + k * f];
+                    *a = a.wrapping_add(w.wrapping_mul(val));
+                }
+                q += ow * f;
+                w0 = w0.wrapping_sub(step);
+            }
+        }
+        return;
+    }
     if p.grouped.is_some() {
         let ws = p.span_weights();
         for &(idx, val) in events {
@@ -262,6 +283,32 @@ fn accumulate_with(k: impl Row16, p: &PLayer, acc: &mut [i32], events: &[Msg]) {
             p.for_spans(idx as usize, |pos, n, wb| {
                 add_grouped_span(acc, ws, f, (pos, n, wb), (g0, g1), (wf, c0), val);
             });
+        }
+        return;
+    }
+    if let (Some((ow, step)), Some(vmax)) = (p.conv_spans(), p.val_max16()) {
+        // A convolution with 16-bit tables: the span table, the steps and the 16-bit bound
+        // looked up once for the batch, not per event (as `for_spans` and `fits16` would).
+        let (ws16, ws) = (p.span_weights16(), p.span_weights());
+        let dq = ow * f;
+        for &(idx, val) in events {
+            let r = p.rf_at(idx as usize);
+            let len = r.n as usize * f;
+            let (mut q, mut w0) = (r.pos as usize * f, r.w as usize);
+            if val.unsigned_abs() <= vmax {
+                let v = val as i16;
+                for _ in 0..r.rows {
+                    k.add(&mut acc[q..q + len], &ws16[w0..w0 + len], v);
+                    q += dq;
+                    w0 = w0.wrapping_sub(step);
+                }
+            } else {
+                for _ in 0..r.rows {
+                    add_row_times(&mut acc[q..q + len], &ws[w0..w0 + len], val);
+                    q += dq;
+                    w0 = w0.wrapping_sub(step);
+                }
+            }
         }
         return;
     }
@@ -324,10 +371,19 @@ impl Sim<'_> {
             None => {
                 // Positions reached, weighted by the event's multiplicity; events reaching any.
                 let (mut sum, mut hit) = (0u64, 0u64);
-                for &(idx, val) in events {
-                    let nr = reached(idx);
-                    sum += nr * mult(val);
-                    hit += u64::from(nr > 0);
+                if counts {
+                    for &(idx, val) in events {
+                        let nr = reached(idx);
+                        sum += nr * mult(val);
+                        hit += u64::from(nr > 0);
+                    }
+                } else {
+                    // Every event counts once (the rule tested per batch, not per event).
+                    for &(idx, _) in events {
+                        let nr = reached(idx);
+                        sum += nr;
+                        hit += u64::from(nr > 0);
+                    }
                 }
                 for (s, t) in tally.iter_mut().enumerate() {
                     if let Some((f0, f1)) = p.uniform_range(s) {
@@ -348,12 +404,19 @@ impl Sim<'_> {
                 // The same per group: an event reaches its group's channels only.
                 let mut g = std::mem::take(&mut self.gtally);
                 g.clear();
+                let conv = p.conv_spans().is_some();
                 for &(idx, val) in events {
-                    let k = idx as usize / hwin / cpg;
+                    // A convolution's span entry gives the event's channel with its rows.
+                    let (k, nr) = if conv {
+                        let (c, r) = p.rf_chan_at(idx as usize);
+                        let k = if cpg == 1 { c } else { c / cpg };
+                        (k, u64::from(r.n) * u64::from(r.rows))
+                    } else {
+                        (idx as usize / hwin / cpg, reached(idx))
+                    };
                     if k >= g.len() {
                         g.resize(k + 1, (0, 0));
                     }
-                    let nr = reached(idx);
                     g[k].0 += nr * mult(val);
                     g[k].1 += u64::from(nr > 0);
                 }

@@ -139,11 +139,45 @@ pub(super) fn akida_pass(
     if plain && st.pot.is_empty() {
         // No pool and no trace: each potential is read once, straight from the
         // accumulator, with the channel's activation, bias and slot looked up once.
+        let sums = !st.out_sum.is_empty();
         for o in 0..f {
             let act = hw.activation(o);
             let b = hw.bias[o] as i64;
             let sl0 = p.channel_slot(o);
             let base = o * np;
+            if let (Some(act), Some(sl), false) = (act, sl0, sums) {
+                // The common case (an activation, a slot of whole channels, no sums kept):
+                // neurons below the threshold cost a load, a store and a comparison.
+                let mut spikes = 0u64;
+                for pos in 0..np {
+                    let x = std::mem::take(&mut st.acc[pos * f + o]) as i64 + b;
+                    if act.below(x) {
+                        continue;
+                    }
+                    // 0 ..= 15: fits the event's value.
+                    let a = act.apply_above(x);
+                    if a != 0 {
+                        spikes += 1;
+                        out.push(((base + pos) as u32, a as i32, sl as u32));
+                    }
+                }
+                slot_spikes[sl] += spikes;
+                continue;
+            }
+            if let (None, Some(sl), false) = (act, sl0, sums) {
+                // No activation (a depthwise layer's potentials pass to its pointwise one).
+                let mut spikes = 0u64;
+                for pos in 0..np {
+                    let x = std::mem::take(&mut st.acc[pos * f + o]) as i64 + b;
+                    if x != 0 {
+                        spikes += 1;
+                        let a = x.clamp(i32::MIN as i64, i32::MAX as i64) as i32;
+                        out.push(((base + pos) as u32, a, sl as u32));
+                    }
+                }
+                slot_spikes[sl] += spikes;
+                continue;
+            }
             for pos in 0..np {
                 let x = std::mem::take(&mut st.acc[pos * f + o]);
                 let a = act.map_or(x as i64 + b, |c| c.apply(x as i64 + b));
