@@ -914,8 +914,9 @@ fn conv_table(hw: &HwLayer, wf: usize, cols: &[usize]) -> Vec<i32> {
         let base = g * cpg * kk * wf + col;
         // Input channels past `cin` (a group cut short) have no weights.
         let take = (((g + 1) * cpg).min(cin)).saturating_sub(g * cpg) * kk;
-        for (&w, &off) in wo.iter().zip(&offs).take(take) {
-            t[base + off] = w;
+        let (wo, offs) = (&wo[..take], &offs[..take]);
+        for j in 0..take {
+            t[base + offs[j]] = wo[j];
         }
     }
     t
