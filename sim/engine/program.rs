@@ -103,6 +103,9 @@ pub(crate) struct PLayer {
     /// slot, as `(end, slot)` in order: the update pass attributes its work to slots a run
     /// at a time instead of looking up each neuron's slot.
     pub runs: Vec<(u32, u32)>,
+    /// Per output channel, the slot holding all its neurons, where slots hold whole
+    /// channels (empty otherwise; see [`Self::channel_slot`]).
+    pub chan_slot: Vec<u32>,
     /// DynapCNN: the chip rule of the layer's neurons, worked out once.
     pub rule: Option<Rule16>,
     /// Loihi: [`HwLayer::lif_bias`] channel-last, as the state (empty: uniform bias).
@@ -113,8 +116,14 @@ pub(crate) struct PLayer {
     pub post_off: Vec<u32>,
     /// See [`Self::post_off`].
     pub post_tg: Vec<u32>,
-    /// Conv: per input position (C order), the output rows an event there reaches.
+    /// Conv: per input position of one channel (`h * w` of them), the output rows an event
+    /// there reaches, the weight offset for channel 0 (see [`Self::rf_at`]).
     pub rf: Vec<Rf>,
+    /// Conv: an input index's channel and position within it, `idx / (h * w)` and the
+    /// remainder, without a division per event.
+    pub rf_div: DivBy,
+    /// Conv: the weight offset of one input channel to the next, `kh * kw * wf`.
+    pub rf_chan: usize,
     /// Conv: weight offset from one reached output row to the next, `sh * kw * f`.
     pub rf_step: usize,
     /// Grouped conv: `(input channels per group, output channels per group, input positions
@@ -129,40 +138,31 @@ impl PLayer {
         let p = hw.out_shape.h * hw.out_shape.w;
         let n = f * p;
         let cin = hw.in_shape.c;
-        let (geo, wt, wf) = match hw.synapses {
+        let (geo, wt, wspan, wf) = match hw.synapses {
             Synapses::Conv {
                 kernel: [kh, kw],
                 stride: [sh, sw],
                 pad: [ph, pw],
-                flip,
+                ..
             } => {
                 // Only the input channels of each output channel's group: dense tables hold
                 // zeros elsewhere (a depthwise layer's C x C pairs would cost C times the
                 // work); compact ones hold the group's channels only. The chip rule's rows
                 // read dense tables.
                 let groups = hw.groups.max(1);
-                let (cpg, fpg) = (cin / groups, (f / groups).max(1));
+                let fpg = (f / groups).max(1);
                 let compact = groups > 1 && arith != Arith::Dynapcnn;
                 let wf = if compact { fpg } else { f };
-                let mut wt = vec![0i32; cin * kh * kw * wf];
-                for o in 0..f {
-                    let g = o / fpg;
-                    let col = if compact { o - g * fpg } else { o };
-                    for c in g * cpg..((g + 1) * cpg).min(cin) {
-                        for ky in 0..kh {
-                            for kx in 0..kw {
-                                let (sy, sx) = if flip {
-                                    (kh - 1 - ky, kw - 1 - kx)
-                                } else {
-                                    (ky, kx)
-                                };
-                                wt[((c * kh + ky) * kw + kx) * wf + col] =
-                                    hw.conv_weight(o, c, sy, sx);
-                            }
-                        }
-                    }
-                }
                 let res = span_residues(kw, sw);
+                // The chip rule reads `wt` itself (its rows follow `for_targets`); the other
+                // arithmetics read only the span table, built straight from the weights.
+                let wt = if arith == Arith::Dynapcnn {
+                    let ident: Vec<usize> = (0..kw).collect();
+                    conv_table(hw, wf, &ident)
+                } else {
+                    Vec::new()
+                };
+                let wspan = conv_table(hw, wf, &span_columns(kw, &res));
                 let geo = Geo::Conv {
                     res,
                     h: hw.in_shape.h,
@@ -176,7 +176,7 @@ impl PLayer {
                     oh: hw.out_shape.h,
                     ow: hw.out_shape.w,
                 };
-                (geo, wt, wf)
+                (geo, wt, wspan, wf)
             }
             Synapses::Linear { .. } => {
                 let nin = hw.in_shape.len();
@@ -187,7 +187,7 @@ impl PLayer {
                     }
                 }
                 let col = (0..nin).map(|i| hw.column_of(i) as u32).collect();
-                (Geo::Linear { col }, wt, f)
+                (Geo::Linear { col }, wt, Vec::new(), f)
             }
         };
         if gl.cores.is_empty() {
@@ -253,14 +253,17 @@ impl PLayer {
             }
         }
         let full = slots.len() == 1 && slots[0].neurons() == n;
-        let wspan = span_weights(&geo, &wt, wf);
+        // What `span_weights` hands out: the span table of a conv, `wt` of a linear layer.
+        let spanw = match geo {
+            Geo::Conv { .. } => &wspan,
+            Geo::Linear { .. } => &wt,
+        };
+        let wmax = spanw.iter().map(|x| x.unsigned_abs()).max().unwrap_or(0);
         let (wt16, wspan16) = if arith == Arith::Dynapcnn {
             (narrow(hw, &wt)?, narrow(hw, &wspan)?)
-        } else if arith != Arith::Loihi && wt.iter().all(|&x| i16::try_from(x).is_ok()) {
+        } else if arith != Arith::Loihi && wmax <= i16::MAX as u32 {
             // (`narrow` cannot fail here.) Not for Loihi: its events are unit spikes, which
             // add the 32-bit weights as they are (the 16-bit tables would never be read).
-            // The span table of a conv (its `wt` twin is not read there), `wt` of a linear
-            // layer: what `span_weights16` hands out.
             match geo {
                 Geo::Conv { .. } => (Vec::new(), narrow(hw, &wspan)?),
                 Geo::Linear { .. } => (narrow(hw, &wt)?, Vec::new()),
@@ -271,7 +274,7 @@ impl PLayer {
         let wmax16 = if wt16.is_empty() && wspan16.is_empty() {
             u32::MAX
         } else {
-            wt.iter().map(|x| x.unsigned_abs()).max().unwrap_or(0)
+            wmax
         };
         let mut pl = PLayer {
             geo,
@@ -301,7 +304,10 @@ impl PLayer {
             fcum: Vec::new(),
             funi: Vec::new(),
             runs: Vec::new(),
+            chan_slot: Vec::new(),
             rf: Vec::new(),
+            rf_div: DivBy::new(1),
+            rf_chan: 0,
             rf_step: 0,
             grouped: (hw.groups > 1 && matches!(hw.synapses, Synapses::Conv { .. })).then(|| {
                 (
@@ -360,7 +366,7 @@ impl PLayer {
             Some(r) if r.1 == s => r.0 = end as u32,
             _ => runs.push((end as u32, s)),
         };
-        match chan_slot {
+        match &chan_slot {
             Some(cs) => {
                 // The channels' runs of one slot, `(end channel, slot)`, repeat at every
                 // position: merged a run at a time, not a neuron at a time.
@@ -384,6 +390,7 @@ impl PLayer {
                 }
             }
         }
+        pl.chan_slot = chan_slot.unwrap_or_default();
         Ok(pl)
     }
 
@@ -449,6 +456,12 @@ impl PLayer {
         (up(s.lo), up(s.hi))
     }
 
+    /// The slot holding every neuron of output channel `o`, where slots hold whole channels.
+    #[inline]
+    pub fn channel_slot(&self, o: usize) -> Option<usize> {
+        self.chan_slot.get(o).map(|&s| s as usize)
+    }
+
     /// Slot holding C-order neuron `i`.
     #[inline]
     pub fn slot_of(&self, i: usize) -> usize {
@@ -497,10 +510,35 @@ impl PLayer {
 
     /// Tabulates [`Self::rf`] for `nin` input positions.
     fn set_receptive_fields(&mut self, nin: usize) {
-        if let Geo::Conv { sh, kw, .. } = self.geo {
+        if let Geo::Conv {
+            h, w, kh, sh, kw, ..
+        } = self.geo
+        {
             self.rf_step = sh * kw * self.wf;
+            self.rf_chan = kh * kw * self.wf;
+            self.rf_div = DivBy::new(h * w);
         }
         self.rf = receptive_fields(self, nin);
+    }
+
+    /// Conv: [`Self::rf`]'s entry for input index `idx` (any channel): the entry of its
+    /// position, the weight offset moved to its channel's kernels.
+    #[inline]
+    pub fn rf_at(&self, idx: usize) -> Rf {
+        self.rf_chan_at(idx).1
+    }
+
+    /// [`Self::rf_at`] with the input channel of `idx`.
+    #[inline]
+    pub fn rf_chan_at(&self, idx: usize) -> (usize, Rf) {
+        let (c, i) = self.rf_div.div_rem(idx);
+        let r = self.rf[i];
+        let w = if r.rows == 0 {
+            r.w
+        } else {
+            r.w + (c * self.rf_chan) as u32
+        };
+        (c, Rf { w, ..r })
     }
 
     /// The weights [`Self::for_spans`] offsets point into.
@@ -548,7 +586,7 @@ impl PLayer {
     pub fn spans(&self, idx: usize) -> (usize, usize, usize, usize, usize, usize) {
         match &self.geo {
             Geo::Conv { ow, .. } => {
-                let r = self.rf[idx];
+                let r = self.rf_at(idx);
                 let (pos, n, w, rows) =
                     (r.pos as usize, r.n as usize, r.w as usize, r.rows as usize);
                 (pos, n, w, rows, *ow, self.rf_step)
@@ -557,7 +595,31 @@ impl PLayer {
         }
     }
 
-    /// [`Self::for_spans`] computed from the geometry (what [`Self::rf`] tabulates).
+    /// A convolution's position step (`ow`) and weight step ([`Self::rf_step`]) of one
+    /// reached row to the next, as [`Self::spans`] reads them with [`Self::rf_at`]: for a
+    /// loop over many events that looks the geometry up once. `None` for linear layers.
+    #[inline]
+    pub fn conv_spans(&self) -> Option<(usize, usize)> {
+        match self.geo {
+            Geo::Conv { ow, .. } => Some((ow, self.rf_step)),
+            Geo::Linear { .. } => None,
+        }
+    }
+
+    /// The largest event magnitude whose products with every weight are exact in 16 bits
+    /// (`|val| * wmax16 <= i16::MAX`, see [`Self::wmax16`]); `None` without 16-bit tables.
+    #[inline]
+    pub fn val_max16(&self) -> Option<u32> {
+        match self.wmax16 {
+            u32::MAX => None,
+            0 => Some(u32::MAX),
+            w => Some(i16::MAX as u32 / w),
+        }
+    }
+
+    /// [`Self::for_spans`] computed from the geometry (what [`Self::rf`] tabulates, checked
+    /// against it in the tests).
+    #[cfg(test)]
     fn spans_calc(&self, idx: usize, mut visit: impl FnMut(usize, usize, usize)) {
         match &self.geo {
             Geo::Conv {
@@ -661,46 +723,107 @@ impl Geo {
 /// further; weights at `w`, each next row [`PLayer::rf_step`] lower (one kernel row up).
 #[derive(Debug, Clone, Copy, Default)]
 pub(crate) struct Rf {
-    pos: u32,
-    n: u32,
-    w: u32,
-    rows: u32,
+    pub pos: u32,
+    pub n: u32,
+    pub w: u32,
+    pub rows: u32,
 }
 
-/// [`PLayer::rf`] for `nin` input positions (empty for linear layers).
+/// [`PLayer::rf`] for a layer of `nin` inputs (empty for linear layers).
 ///
 /// An event's spans depend on its channel only through the weight offset, which moves by
-/// one channel's kernel (`kh * kw * f`) per channel: the spans of channel 0's positions are
-/// worked out once and shifted for the others (the table of [`PLayer::spans_calc`] at every
-/// position, without a division per position).
+/// one channel's kernel (`kh * kw * wf`) per channel: the spans of channel 0's positions are
+/// worked out once and shifted for the others as they are looked up ([`PLayer::rf_at`]; a
+/// table over every channel was 2 M entries, 34 MB, for AkidaNet 0.5/224).
 fn receptive_fields(pl: &PLayer, nin: usize) -> Vec<Rf> {
-    let &Geo::Conv { h, w, kh, kw, .. } = &pl.geo else {
+    let &Geo::Conv {
+        h,
+        w,
+        kh,
+        kw,
+        sh,
+        sw,
+        ph,
+        pw,
+        oh,
+        ow,
+        ref res,
+    } = &pl.geo
+    else {
         return Vec::new();
     };
-    let hw = h * w;
-    let first: Vec<Rf> = (0..hw.min(nin))
-        .map(|idx| {
-            let mut r = Rf::default();
-            pl.spans_calc(idx, |pos, n, w| {
-                if r.rows == 0 {
-                    (r.pos, r.n, r.w) = (pos as u32, n as u32, w as u32);
-                }
-                r.rows += 1;
-            });
-            r
+    // The reach is separable: the rows an input row meets (and the kernel row of the first)
+    // depend on `y` only, the columns (and the regrouped tap of the first) on `x` only, as
+    // `Geo::reach` and `PLayer::spans_calc` work them out; `h + w` of those, then one entry
+    // per position, instead of the whole walk per position.
+    let ys: Vec<Option<(usize, usize, usize)>> = (0..h)
+        .map(|y| {
+            let t = y + ph;
+            let lo = (t + 1).saturating_sub(kh).div_ceil(sh);
+            let hi = (t / sh + 1).min(oh);
+            (lo < hi).then(|| (lo, hi - lo, t - lo * sh))
         })
         .collect();
-    let step = (kh * kw * pl.wf) as u32;
-    let mut rf = Vec::with_capacity(nin);
-    for c in 0..nin.div_ceil(hw.max(1)) {
-        let take = (nin - c * hw).min(hw);
-        let shift = c as u32 * step;
-        rf.extend(first[..take].iter().map(|r| Rf {
-            w: if r.rows == 0 { r.w } else { r.w + shift },
-            ..*r
-        }));
+    let xs: Vec<Option<(usize, usize, usize)>> = (0..w)
+        .map(|x| {
+            let u = x + pw;
+            let lo = (u + 1).saturating_sub(kw).div_ceil(sw);
+            let hi = (u / sw + 1).min(ow);
+            (lo < hi).then(|| {
+                let kx0 = u - lo * sw;
+                let (start, last) = res[kx0 % sw];
+                (lo, hi - lo, start + (last - kx0) / sw)
+            })
+        })
+        .collect();
+    let wf = pl.wf;
+    let mut rf = Vec::with_capacity((h * w).min(nin));
+    for y in ys {
+        for &x in &xs {
+            rf.push(match (y, x) {
+                (Some((oy, rows, ky)), Some((ox, n, col))) => Rf {
+                    pos: (oy * ow + ox) as u32,
+                    n: n as u32,
+                    w: ((ky * kw + col) * wf) as u32,
+                    rows: rows as u32,
+                },
+                _ => Rf::default(),
+            });
+        }
     }
+    rf.truncate(nin);
     rf
+}
+
+/// Quotient and remainder by a divisor fixed per layer, for 32-bit numerators (event
+/// indices): Lemire's fastdiv, `q = (M * n) >> 64` with `M = ceil(2^64 / d)`, exact for
+/// every `n, d < 2^32`; a multiplication per event instead of a division.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct DivBy {
+    d: u64,
+    m: u64,
+}
+
+impl DivBy {
+    /// Division by `d` (at least 1, below 2^32).
+    pub fn new(d: usize) -> DivBy {
+        let d = d.max(1) as u64;
+        DivBy {
+            d,
+            // `u64::MAX / d + 1` is `ceil(2^64 / d)`; it wraps to 0 for `d = 1` only.
+            m: (u64::MAX / d).wrapping_add(1),
+        }
+    }
+
+    /// `(n / d, n % d)` for `n < 2^32`.
+    #[inline]
+    pub fn div_rem(self, n: usize) -> (usize, usize) {
+        if self.d == 1 {
+            return (n, 0);
+        }
+        let q = ((u128::from(self.m) * n as u128) >> 64) as u64;
+        (q as usize, n - (q * self.d) as usize)
+    }
 }
 
 /// Per residue `r < sw` of `kx mod sw`: `(first column in a regrouped kernel row, largest kx)`
@@ -723,9 +846,11 @@ fn span_residues(kw: usize, sw: usize) -> Vec<(usize, usize)> {
 ///
 /// [`Rule16::row`]: crate::neuron::dynapcnn::Rule16::row
 fn narrow(hw: &HwLayer, w: &[i32]) -> Result<Vec<i16>, EngineError> {
-    // Checked first, then converted in a plain loop: collecting `Result`s one weight at a
-    // time cost a tenth of an AkidaNet engine's set-up (callgrind).
-    if let Some(x) = w.iter().find(|&&x| i16::try_from(x).is_err()) {
+    // Checked first (a reduction without an early exit, which vectorises), then converted
+    // in a plain loop: collecting `Result`s one weight at a time cost a tenth of an AkidaNet
+    // engine's set-up (callgrind).
+    let bad = w.iter().fold(false, |b, &x| b | (i32::from(x as i16) != x));
+    if let Some(x) = w.iter().find(|&&x| bad && i16::try_from(x).is_err()) {
         return Err(EngineError::Layout(format!(
             "hardware layer `{}`: weight {x} does not fit the 16-bit state",
             hw.name
@@ -737,7 +862,69 @@ fn narrow(hw: &HwLayer, w: &[i32]) -> Result<Vec<i16>, EngineError> {
     Ok(out)
 }
 
-/// Conv: `wt` regrouped for [`PLayer::for_spans`]; linear: empty.
+/// Per kernel column `kx`, its column in a row of [`PLayer::wspan`] (see
+/// [`span_residues`]): the taps of residue `r` from the largest down.
+fn span_columns(kw: usize, res: &[(usize, usize)]) -> Vec<usize> {
+    let sw = res.len();
+    (0..kw)
+        .map(|kx| {
+            let (start, last) = res[kx % sw];
+            start + (last - kx) / sw
+        })
+        .collect()
+}
+
+/// A conv layer's weights as a `[c][ky][column][wf]` table, tap `kx` of a kernel row in
+/// column `cols[kx]` (identity: [`PLayer::wt`]; [`span_columns`]: [`PLayer::wspan`]), in one
+/// pass over the stored weights `[o][c / groups][ky][kx]`: `wf` is `f`, or a group's
+/// channels where the table is compact (zeros between groups in a dense one).
+fn conv_table(hw: &HwLayer, wf: usize, cols: &[usize]) -> Vec<i32> {
+    let Synapses::Conv {
+        kernel: [kh, kw],
+        flip,
+        ..
+    } = hw.synapses
+    else {
+        return Vec::new();
+    };
+    let (cin, f) = (hw.in_shape.c, hw.out_shape.c);
+    let groups = hw.groups.max(1);
+    let (cpg, fpg) = (cin / groups, (f / groups).max(1));
+    let mut t = vec![0i32; cin * kh * kw * wf];
+    let kk = kh * kw;
+    // The table offset of each stored tap `(sy, sx)` within one input channel's block.
+    let tap: Vec<usize> = (0..kk)
+        .map(|i| {
+            let (sy, sx) = (i / kw, i % kw);
+            let (ky, kx) = if flip {
+                (kh - 1 - sy, kw - 1 - sx)
+            } else {
+                (sy, sx)
+            };
+            (ky * kw + cols[kx]) * wf
+        })
+        .collect();
+    // ... and of each stored weight of one output channel, from its group's first channel.
+    let offs: Vec<usize> = (0..cpg * kk)
+        .map(|j| (j / kk) * kk * wf + tap[j % kk])
+        .collect();
+    for (o, wo) in hw.weight.chunks_exact(cpg * kk).enumerate().take(f) {
+        let g = o / fpg;
+        let col = if wf == f { o } else { o - g * fpg };
+        let base = g * cpg * kk * wf + col;
+        // Input channels past `cin` (a group cut short) have no weights.
+        let take = (((g + 1) * cpg).min(cin)).saturating_sub(g * cpg) * kk;
+        let (wo, offs) = (&wo[..take], &offs[..take]);
+        for j in 0..take {
+            t[base + offs[j]] = wo[j];
+        }
+    }
+    t
+}
+
+/// Conv: `wt` regrouped for [`PLayer::for_spans`]; linear: empty (what [`conv_table`] builds
+/// directly, kept as its reference).
+#[cfg(test)]
 fn span_weights(geo: &Geo, wt: &[i32], f: usize) -> Vec<i32> {
     let Geo::Conv { kw, sw, res, .. } = geo else {
         return Vec::new();
@@ -810,7 +997,10 @@ mod tests {
             fcum: Vec::new(),
             funi: Vec::new(),
             runs: Vec::new(),
+            chan_slot: Vec::new(),
             rf: Vec::new(),
+            rf_div: DivBy::new(1),
+            rf_chan: 0,
             rf_step: 0,
             grouped: None,
         };
@@ -818,9 +1008,110 @@ mod tests {
         pl
     }
 
+    /// `conv_table` equals the tables it replaced: `wt` tap by tap through
+    /// [`HwLayer::conv_weight`] (dense or compact per group, flipped or not), and `wspan` as
+    /// `span_weights` regroups that `wt`.
+    #[test]
+    fn conv_tables_in_one_pass_equal_the_tap_by_tap_ones() {
+        let cases = [
+            // (cin, f, groups, (kh, kw), (sh, sw), flip, compact)
+            (3, 4, 1, (3, 3), (2, 2), true, false),
+            (6, 6, 6, (3, 3), (1, 1), true, true),
+            (6, 6, 6, (3, 3), (2, 2), false, false),
+            (4, 8, 2, (5, 2), (1, 2), false, true),
+            (8, 4, 4, (1, 4), (1, 3), true, true),
+            (5, 7, 1, (1, 1), (1, 1), false, false),
+        ];
+        for (cin, f, groups, (kh, kw), (sh, sw), flip, compact) in cases {
+            let cpg = cin / groups;
+            let weight: Vec<i32> = (0..f * cpg * kh * kw)
+                .map(|i| (i as i32 * 29 % 97) - 48)
+                .collect();
+            let hw = HwLayer {
+                name: "t".into(),
+                layers: vec![0],
+                inputs: Vec::new(),
+                outputs: Vec::new(),
+                in_shape: Shape::new(cin, 9, 9),
+                out_shape: Shape::new(f, 5, 5),
+                post_shape: Shape::new(f, 5, 5),
+                synapses: Synapses::Conv {
+                    kernel: [kh, kw],
+                    stride: [sh, sw],
+                    pad: [0, 0],
+                    flip,
+                },
+                pool: None,
+                weight,
+                bias: vec![0; f],
+                groups,
+                acts: Vec::new(),
+                lif_bias: Vec::new(),
+                neuron: HwNeuron::None,
+                scale: 1.0,
+            };
+            let fpg = f / groups;
+            let wf = if compact { fpg } else { f };
+            let mut want = vec![0i32; cin * kh * kw * wf];
+            for o in 0..f {
+                let g = o / fpg;
+                let col = if compact { o - g * fpg } else { o };
+                for c in 0..cin {
+                    if compact && c / cpg != g {
+                        continue;
+                    }
+                    for ky in 0..kh {
+                        for kx in 0..kw {
+                            let (sy, sx) = if flip {
+                                (kh - 1 - ky, kw - 1 - kx)
+                            } else {
+                                (ky, kx)
+                            };
+                            want[((c * kh + ky) * kw + kx) * wf + col] =
+                                hw.conv_weight(o, c, sy, sx);
+                        }
+                    }
+                }
+            }
+            let ident: Vec<usize> = (0..kw).collect();
+            assert_eq!(conv_table(&hw, wf, &ident), want, "wt {cin} {f} {groups}");
+            let res = span_residues(kw, sw);
+            let geo = Geo::Conv {
+                h: 9,
+                w: 9,
+                kh,
+                kw,
+                sh,
+                sw,
+                ph: 0,
+                pw: 0,
+                oh: 5,
+                ow: 5,
+                res: res.clone(),
+            };
+            assert_eq!(
+                conv_table(&hw, wf, &span_columns(kw, &res)),
+                span_weights(&geo, &want, wf),
+                "wspan {cin} {f} {groups}"
+            );
+        }
+    }
+
     #[test]
     fn receptive_fields_shifted_per_channel_equal_the_direct_table() {
-        for (k, st, pad) in [((3, 3), (2, 2), (1, 1)), ((5, 2), (1, 2), (2, 0))] {
+        let cases = [
+            ((3, 3), (2, 2), (1, 1)),
+            ((5, 2), (1, 2), (2, 0)),
+            ((5, 5), (2, 2), (0, 0)),
+            ((3, 3), (1, 1), (0, 0)),
+            ((3, 2), (1, 2), (1, 1)),
+            ((4, 5), (3, 3), (2, 1)),
+            ((2, 2), (3, 3), (0, 0)),
+            ((1, 4), (1, 4), (0, 3)),
+            ((1, 1), (1, 1), (0, 0)),
+            ((7, 7), (1, 1), (3, 3)),
+        ];
+        for (k, st, pad) in cases {
             let pl = conv(3, (7, 6), k, st, pad, 4);
             let direct: Vec<(u32, u32, u32, u32)> = (0..3 * 7 * 6)
                 .map(|idx| {
@@ -834,9 +1125,42 @@ mod tests {
                     r
                 })
                 .collect();
-            let table: Vec<(u32, u32, u32, u32)> =
-                pl.rf.iter().map(|r| (r.pos, r.n, r.w, r.rows)).collect();
+            let table: Vec<(u32, u32, u32, u32)> = (0..3 * 7 * 6)
+                .map(|idx| pl.rf_at(idx))
+                .map(|r| (r.pos, r.n, r.w, r.rows))
+                .collect();
             assert_eq!(table, direct, "k {k:?} s {st:?} pad {pad:?}");
+        }
+    }
+
+    /// `DivBy` equals `/` and `%`: small divisors, powers of two and their neighbours, the
+    /// largest ones, over numerators at the ends of the 32-bit range and near multiples.
+    #[test]
+    fn fast_division_equals_the_division() {
+        let mut ds: Vec<u64> = (1..300).collect();
+        for k in 1..32 {
+            ds.extend([(1u64 << k) - 1, 1 << k, (1 << k) + 1]);
+        }
+        ds.extend([12544, 50176, 3136, 784, 196, 49, u32::MAX as u64]);
+        for d in ds {
+            let dv = DivBy::new(d as usize);
+            let mut ns: Vec<u64> = (0..200).collect();
+            ns.extend([u32::MAX as u64, u32::MAX as u64 - 1, 1 << 31]);
+            for m in [1u64, 2, 3, 1000, 65_537, (u32::MAX as u64) / d] {
+                let b = m.saturating_mul(d);
+                ns.extend(
+                    [b.saturating_sub(1), b, b + 1]
+                        .into_iter()
+                        .filter(|&n| n <= u32::MAX as u64),
+                );
+            }
+            for n in ns {
+                assert_eq!(
+                    dv.div_rem(n as usize),
+                    ((n / d) as usize, (n % d) as usize),
+                    "{n} / {d}"
+                );
+            }
         }
     }
 
