@@ -66,6 +66,66 @@ impl Rare {
     }
 }
 
+/// The state of [`Run::events`], the loop over a run of CD events.
+struct Run {
+    width: u32,
+    height: u32,
+    /// Keeps bit 31 while every pixel is on the sensor (`x - width` and `y - height`
+    /// negative).
+    inside: u32,
+    /// Gets bit 63 once a time goes back (`t - last` negative: times stay far below 2^63).
+    back: u64,
+    last: u64,
+    base: u64,
+    /// Events of the block so far.
+    len: usize,
+}
+
+impl Run {
+    /// Decodes the CD events (type 0 or 1) at the start of `words` into `events` and
+    /// returns how many words it took: it stops at the first other word.
+    ///
+    /// A function of its own, not inlined, so that its loop has nothing else in it: in one
+    /// loop with the other words' code, LLVM kept values on the stack or shuffled them
+    /// between registers on every event.
+    #[inline(never)]
+    fn events(&mut self, words: &[u32], events: &mut [Event; BLOCK]) -> usize {
+        let Run {
+            width,
+            height,
+            mut inside,
+            mut back,
+            mut last,
+            base,
+            mut len,
+        } = *self;
+        debug_assert!(len + words.len() <= BLOCK);
+        // `len` is at most the words before `words` in the block, so the events left cover
+        // `words`.
+        let mut k = words.len();
+        for (i, (e, &w)) in events[len..].iter_mut().zip(words).enumerate() {
+            if w >= 0x2000_0000 {
+                k = i;
+                break;
+            }
+            let (x, y) = ((w >> 11) & 0x7ff, w & 0x7ff);
+            let t = base + u64::from((w >> 22) & 63);
+            inside &= x.wrapping_sub(width) & y.wrapping_sub(height);
+            back |= t.wrapping_sub(last);
+            last = t;
+            *e = Event {
+                t_us: t,
+                x: x as u16,
+                y: y as u16,
+                p: (w >> 28) as u8,
+            };
+        }
+        len += k;
+        (self.inside, self.back, self.last, self.len) = (inside, back, last, len);
+        k
+    }
+}
+
 impl Evt2Decoder {
     pub fn new(g: Geometry) -> Self {
         Evt2Decoder {
@@ -146,12 +206,10 @@ impl Evt2Decoder {
     ///
     /// One pass with no error branch: the checks on every event (pixel on the sensor, time
     /// not going back) are folded into sign bits that are tested once, after the block.
-    /// Its one branch is "is this word an event", which nearly always goes the same way (a
-    /// TIME_HIGH comes every 64 us, a thousand events apart in a busy scene); the other
-    /// words go to [`Rare::word`], out of line, so that the loop over the events keeps its
-    /// registers. Events are written in place into `out`, grown by a block first (`len <
-    /// BLOCK`: the mask changes nothing but spares the bounds check), then cut to what the
-    /// block held. A block with any word the exact loop would treat differently (an
+    /// The events between two other words (a TIME_HIGH comes every 64 us, a thousand
+    /// events apart in a busy scene) go through [`Run::events`], a loop with nothing else
+    /// in it; the other words go to [`Rare::word`], out of line. Events are written in
+    /// place into `out`, grown by a block first, then cut to what the block held. A block with any word the exact loop would treat differently (an
     /// error, a wrap of TIME_HIGH, an undefined type) is given up.
     #[inline(never)]
     fn decode_fast(&mut self, block: &[u8], out: &mut Vec<Event>) -> Option<u64> {
@@ -174,35 +232,31 @@ impl Evt2Decoder {
             out.truncate(before);
             return None;
         };
-        // Sign bits: `inside` keeps bit 31 while every pixel is on the sensor (`x - width`
-        // and `y - height` negative), `back` gets bit 63 once a time goes back (`t - last`
-        // negative: times stay far below 2^63).
-        let (mut inside, mut back) = (!0u32, 0u64);
-        let mut last = self.last_t;
-        let mut base = rare.base;
-        let mut len = 0;
-        // The words copied out first (a vectorised copy): read straight from the bytes, they
-        // leave the loop a register short, and it spills.
-        for &w in &words[..n] {
-            if w < 0x2000_0000 {
-                // CD_OFF / CD_ON (type 0 or 1).
-                let (x, y) = ((w >> 11) & 0x7ff, w & 0x7ff);
-                let t = base + u64::from((w >> 22) & 63);
-                inside &= x.wrapping_sub(width) & y.wrapping_sub(height);
-                back |= t.wrapping_sub(last);
-                last = t;
-                events[len & (BLOCK - 1)] = Event {
-                    t_us: t,
-                    x: x as u16,
-                    y: y as u16,
-                    p: (w >> 28) as u8,
-                };
-                len += 1;
-            } else {
+        let mut run = Run {
+            width,
+            height,
+            inside: !0,
+            back: 0,
+            last: self.last_t,
+            base: rare.base,
+            len: 0,
+        };
+        let mut at = 0;
+        while at < n {
+            at += run.events(&words[at..n], events);
+            if let Some(&w) = words[..n].get(at) {
                 rare.word(w);
-                base = rare.base;
+                run.base = rare.base;
+                at += 1;
             }
         }
+        let Run {
+            inside,
+            back,
+            last,
+            len,
+            ..
+        } = run;
         // `back` holds only while every time is below 2^63: far from any wrap count a real
         // file reaches (`loops`), and else the exact loop decides.
         if rare.odd || inside >> 31 == 0 || back >> 63 != 0 || self.loops >= 1 << 28 {
