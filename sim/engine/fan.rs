@@ -3,7 +3,7 @@
 //! least one neuron it has a synapse to, and to no other (Loihi's routing tables name
 //! destination cores, not layers).
 
-use super::program::{Geo, PLayer};
+use super::program::{DivBy, Geo, PLayer};
 
 /// The slots of one layer that each of its inputs reaches.
 #[derive(Debug, Clone)]
@@ -85,11 +85,9 @@ const MAX_REACH_ENTRIES: usize = 1 << 21;
 /// position; a linear event reaches every neuron of every slot, one row for all inputs.
 #[derive(Debug, Clone)]
 pub(crate) struct Reach {
-    /// Input positions with a row of their own: `h * w` (conv), 1 (linear).
-    per: usize,
-    /// `u64::MAX / per + 1` (wrapping): the row of an input in two multiplications
-    /// (Lemire's fastmod, exact for 32-bit operands) instead of a division per event.
-    magic: u64,
+    /// Input positions with a row of their own, `h * w` (conv) or 1 (linear), as a divisor:
+    /// the row of an input in two multiplications instead of a division per event.
+    per: DivBy,
     nslots: usize,
     /// `(neurons reached, words read)` of slot `s` for inputs at position `r`, at
     /// `[r * nslots + s]`; words read are those of the reached weights, rounded up to
@@ -141,10 +139,8 @@ impl Reach {
                 tab.push((u32::try_from(reach).ok()?, u32::try_from(reads).ok()?));
             }
         }
-        let magic = (u64::MAX / per as u64).wrapping_add(1);
         Some(Reach {
-            per,
-            magic,
+            per: DivBy::new(per),
             nslots,
             tab,
         })
@@ -153,9 +149,7 @@ impl Reach {
     /// `(neurons reached, words read)` on slot `s` of an event at input `idx`.
     #[inline]
     pub fn at(&self, idx: usize, s: usize) -> (u32, u32) {
-        let low = self.magic.wrapping_mul(idx as u32 as u64);
-        let row = ((u128::from(low) * self.per as u128) >> 64) as usize;
-        self.tab[row * self.nslots + s]
+        self.tab[self.per.rem(idx) * self.nslots + s]
     }
 
     /// Whether an event at input `idx` reaches slot `s`.

@@ -824,6 +824,15 @@ impl DivBy {
         let q = ((u128::from(self.m) * n as u128) >> 64) as u64;
         (q as usize, n - (q * self.d) as usize)
     }
+
+    /// `n % d` for `n < 2^32`, in two multiplications (Lemire's fastmod: the low 64 bits of
+    /// `M * n` are the fraction `n / d` scaled by 2^64; times `d`, the high bits are the
+    /// remainder). Exact for `d = 1` too (`M` wraps to 0).
+    #[inline]
+    pub fn rem(self, n: usize) -> usize {
+        let low = self.m.wrapping_mul(n as u32 as u64);
+        ((u128::from(low) * u128::from(self.d)) >> 64) as usize
+    }
 }
 
 /// Per residue `r < sw` of `kx mod sw`: `(first column in a regrouped kernel row, largest kx)`
@@ -1133,8 +1142,9 @@ mod tests {
         }
     }
 
-    /// `DivBy` equals `/` and `%`: small divisors, powers of two and their neighbours, the
-    /// largest ones, over numerators at the ends of the 32-bit range and near multiples.
+    /// `DivBy` equals `/` and `%` (`div_rem` and `rem`): small divisors, powers of two and
+    /// their neighbours, the largest ones, over numerators at the ends of the 32-bit range
+    /// and near multiples.
     #[test]
     fn fast_division_equals_the_division() {
         let mut ds: Vec<u64> = (1..300).collect();
@@ -1160,6 +1170,7 @@ mod tests {
                     ((n / d) as usize, (n % d) as usize),
                     "{n} / {d}"
                 );
+                assert_eq!(dv.rem(n as usize), (n % d) as usize, "{n} % {d}");
             }
         }
     }

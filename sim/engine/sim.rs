@@ -27,9 +27,9 @@ use chip::Pending;
 
 use crate::io::MAX_INPUT_COUNT as MAX_COUNT;
 
-/// The AVX2 token where the CPU has it (checked at run time by `pulp`) for the Loihi
-/// kernels ([`stepped::lif_pass`], the unit-event rows of the synaptic input); `None` in a
-/// test thread that asked for the portable kernels ([`force_portable`]).
+/// The AVX2 token where the CPU has it (checked at run time by `pulp`) for the engine's
+/// kernels ([`stepped::lif_pass`], the rows of the synaptic input); `None` in a test thread
+/// that asked for the portable kernels ([`force_portable`]).
 #[cfg(target_arch = "x86_64")]
 #[inline]
 fn avx2() -> Option<pulp::x86::V3> {
@@ -40,12 +40,25 @@ fn avx2() -> Option<pulp::x86::V3> {
     pulp::x86::V3::try_new()
 }
 
+/// The kernels' portable flavour (the compiler's code for the baseline SSE2), one of the
+/// two tokens the engine's kernel traits are implemented for (`accumulate`'s rows,
+/// `stepped`'s LIF step).
+#[derive(Clone, Copy)]
+struct Portable;
+
+/// The kernels' AVX2 flavour: holds `pulp`'s token, so the CPU has AVX2 (checked at run
+/// time, [`avx2`]) and the intrinsics are safe to call. The portable build cannot use them
+/// (no `-C target-cpu`).
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct Avx2(pulp::x86::V3);
+
 #[cfg(test)]
 thread_local! {
     static PORTABLE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
 }
 
-/// Tests: the Loihi kernels of this thread's runs take the portable path (`true`) or the
+/// Tests: the kernels of this thread's runs take the portable path (`true`) or the
 /// CPU's best (`false`); returns whether the CPU has AVX2, i.e. whether the two differ.
 #[cfg(test)]
 pub(super) fn force_portable(on: bool) -> bool {

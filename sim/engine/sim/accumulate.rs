@@ -2,7 +2,9 @@
 //! layers, Loihi's steps): a batch of events is added into the layer's accumulator, and the
 //! core is charged for the synaptic operations its own neurons saw.
 
-use super::{Msg, Sim};
+#[cfg(target_arch = "x86_64")]
+use super::Avx2;
+use super::{Msg, Portable, Sim};
 use crate::engine::fan::Fan;
 use crate::engine::program::{Geo, PLayer};
 use crate::engine::queue::Ps;
@@ -283,9 +285,6 @@ trait Row16: Copy {
 }
 
 /// The portable kernel: [`add_row16`], which LLVM vectorises for the baseline SSE2.
-#[derive(Clone, Copy)]
-struct Portable;
-
 impl Row16 for Portable {
     #[inline(always)]
     fn add(self, row: &mut [i32], w: &[i16], v: i16) {
@@ -293,14 +292,8 @@ impl Row16 for Portable {
     }
 }
 
-/// AVX2, where the CPU has it (checked at run time by `pulp`, whose token makes the
-/// intrinsics safe to call): 16 products per `vpmullw`, widened by `vpmovsxwd`. The portable
-/// build cannot use them (no `-C target-cpu`), and its SSE2 code takes about two
-/// instructions a synaptic operation where this takes about half of one.
-#[cfg(target_arch = "x86_64")]
-#[derive(Clone, Copy)]
-struct Avx2(pulp::x86::V3);
-
+/// AVX2: 16 products per `vpmullw`, widened by `vpmovsxwd`; the portable build's SSE2 code
+/// takes about two instructions a synaptic operation where this takes about half of one.
 #[cfg(target_arch = "x86_64")]
 impl Row16 for Avx2 {
     #[inline(always)]
@@ -344,7 +337,7 @@ impl Row16 for Avx2 {
 /// 16-bit rows run on AVX2 where the CPU has it: the sums are the same integers either way.
 fn accumulate(p: &PLayer, acc: &mut [i32], events: &[Msg]) {
     #[cfg(target_arch = "x86_64")]
-    if let Some(simd) = pulp::x86::V3::try_new() {
+    if let Some(simd) = super::avx2() {
         // The whole loop in the token's target-feature context, so that the kernel inlines.
         return simd.vectorize(
             #[inline(always)]
@@ -437,6 +430,43 @@ fn accumulate_with(k: impl Row16, p: &PLayer, acc: &mut [i32], events: &[Msg]) {
     }
 }
 
+/// Over `events`: the neurons each reaches (`reached`) times its multiplicity (`mult`),
+/// summed, and the events that reach any. Generic over `mult`, so that each rule's loop
+/// keeps its sums in registers.
+#[inline(always)]
+fn reached_sums(
+    events: &[Msg],
+    reached: impl Fn(u32) -> u64,
+    mult: impl Fn(i32) -> u64,
+) -> (u64, u64) {
+    let (mut sum, mut hit) = (0u64, 0u64);
+    for &(idx, val) in events {
+        let nr = reached(idx);
+        sum += nr * mult(val);
+        hit += u64::from(nr > 0);
+    }
+    (sum, hit)
+}
+
+/// Over `events`, from the reach table `rt` on slot `s`: synaptic operations (neurons
+/// reached times `mult`), events reaching any neuron, synapse-memory words read.
+#[inline(always)]
+fn table_sums(
+    rt: &crate::engine::fan::Reach,
+    events: &[Msg],
+    s: usize,
+    mult: impl Fn(i32) -> u64,
+) -> (u64, u64, u64) {
+    let (mut syn, mut hits, mut reads) = (0u64, 0u64, 0u64);
+    for &(idx, val) in events {
+        let (reach, rd) = rt.at(idx as usize, s);
+        syn += u64::from(reach) * mult(val);
+        hits += u64::from(reach > 0);
+        reads += u64::from(rd);
+    }
+    (syn, hits, reads)
+}
+
 impl Sim<'_> {
     /// Whether batches are counted once per consumer layer as they are sent
     /// ([`Self::tallies`]): the layer-by-layer dataflow, where every slot receives every
@@ -474,21 +504,13 @@ impl Sim<'_> {
         match p.grouped {
             None => {
                 // Positions reached, weighted by the event's multiplicity; events reaching any.
-                let (mut sum, mut hit) = (0u64, 0u64);
-                if counts {
-                    for &(idx, val) in events {
-                        let nr = reached(idx);
-                        sum += nr * mult(val);
-                        hit += u64::from(nr > 0);
-                    }
+                // The rule tested per batch, not per event: every event counts once
+                // unless events carry counts.
+                let (sum, hit) = if counts {
+                    reached_sums(events, reached, |v| v.max(0) as u64)
                 } else {
-                    // Every event counts once (the rule tested per batch, not per event).
-                    for &(idx, _) in events {
-                        let nr = reached(idx);
-                        sum += nr;
-                        hit += u64::from(nr > 0);
-                    }
-                }
+                    reached_sums(events, reached, |_| 1)
+                };
                 for (s, t) in tally.iter_mut().enumerate() {
                     if let Some((f0, f1)) = p.uniform_range(s) {
                         let k = (f1 - f0) as u64;
@@ -614,24 +636,14 @@ impl Sim<'_> {
         if let (Some(rt), None) = (&eng.reach[l], p.grouped) {
             // The counts from the engine's table, then the arithmetic of the events whose
             // first reached slot this is (see below): the same sums as the walk.
-            if counts {
-                for &(idx, val) in walked {
-                    let (reach, rd) = rt.at(idx as usize, s);
-                    syn += u64::from(reach) * val.max(0) as u64;
-                    hits += u64::from(reach > 0);
-                    reads += u64::from(rd);
-                }
+            // One synaptic operation per neuron reached (Loihi, Akida) unless events carry
+            // counts (DynapCNN): the rule tested per batch, not per event.
+            let (sy, hi, rs) = if counts {
+                table_sums(rt, walked, s, |v| v.max(0) as u64)
             } else {
-                // One synaptic operation per neuron reached (Loihi, Akida): no multiplicity.
-                let (mut sy, mut hi, mut rs) = (0u64, 0u64, 0u64);
-                for &(idx, _) in walked {
-                    let (reach, rd) = rt.at(idx as usize, s);
-                    sy += u64::from(reach);
-                    hi += u64::from(reach > 0);
-                    rs += u64::from(rd);
-                }
-                (syn, hits, reads) = (syn + sy, hits + hi, reads + rs);
-            }
+                table_sums(rt, walked, s, |_| 1)
+            };
+            (syn, hits, reads) = (syn + sy, hits + hi, reads + rs);
             add_led(p, acc, walked, fan, s);
         }
         let walked = if eng.reach[l].is_some() && p.grouped.is_none() {

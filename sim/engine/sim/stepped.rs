@@ -8,7 +8,9 @@
 //! receive timeline that integrates arriving spikes into the next step's input; the two
 //! overlap, and the step's barrier waits for both.
 
-use super::{Ev, LayerState, Msg, Sim};
+#[cfg(target_arch = "x86_64")]
+use super::Avx2;
+use super::{Ev, LayerState, Msg, Portable, Sim};
 use crate::engine::program::PLayer;
 use crate::engine::queue::{Phase, Ps};
 use crate::engine::STEP_TERMS;
@@ -286,9 +288,6 @@ trait Step8: Copy {
 }
 
 /// The portable kernel: [`loihi::lif_step8`], the compiler's vector code for SSE2.
-#[derive(Clone, Copy)]
-struct Portable;
-
 impl Step8 for Portable {
     #[inline(always)]
     fn step(
@@ -303,11 +302,7 @@ impl Step8 for Portable {
     }
 }
 
-/// AVX2 where the CPU has it: [`loihi::lif_step8_avx2`].
-#[cfg(target_arch = "x86_64")]
-#[derive(Clone, Copy)]
-struct Avx2(pulp::x86::V3);
-
+/// AVX2: [`loihi::lif_step8_avx2`].
 #[cfg(target_arch = "x86_64")]
 impl Step8 for Avx2 {
     #[inline(always)]
