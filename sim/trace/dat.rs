@@ -112,47 +112,51 @@ impl DatDecoder {
     /// nor wrapping), appends them all to `out` and returns true; otherwise returns false
     /// with the decoder and `out` untouched.
     ///
-    /// One pass with no branch but the loop's: each record is read as one 64-bit word and
-    /// written in place into `out` (grown by the block first), and its checks are folded
-    /// into sign bits tested once, after the block: `inside` keeps bit 31 while every
-    /// `x - width`, `y - height` and `p - 2` is negative, `back` gets bit 63 once a time is
-    /// below the one before. A block that fails is cut back out (`truncate`), which is rare.
+    /// Two passes with no branch but the loops': the checks first, folded into sign bits
+    /// and flags over the whole block (`inside` keeps bit 31 while every `x - width`,
+    /// `y - height` and `p - 2` is negative; `back` is set once a time is below the one
+    /// before), then, for a block that passes, the events appended by one `extend` over the
+    /// records, which writes each once with neither zeroing nor a capacity check. Each
+    /// pass's state stays in registers: in one fused pass, the state a closure shares with
+    /// `extend`'s loop lived in memory.
     #[inline(never)]
     fn decode_fast(&mut self, block: &[u8], out: &mut Vec<Event>) -> bool {
         let (width, height) = (self.width, self.height);
-        let n = block.len() / 8;
-        if n == 0 {
-            return true;
-        }
-        let before = out.len();
-        out.resize(before + n, Event::default());
-        // No wrap in the block (checked below): every time is this epoch plus the 32-bit
-        // timestamp.
-        let epoch = self.loops << 32;
-        let (mut inside, mut back) = (!0u32, 0u64);
-        let mut prev = u64::from(self.last_ts);
-        // Whole 8-byte arrays: each record is one 64-bit load.
+        // Each record is one 64-bit load: the time in the low half, the word in the high.
         let (records, _) = block.as_chunks::<8>();
-        for (e, &c) in out[before..].iter_mut().zip(records) {
-            let r = u64::from_le_bytes(c);
-            let (ts, w) = (r & 0xffff_ffff, (r >> 32) as u32);
+        let Some(first) = records.first() else {
+            return true;
+        };
+        let ts = |c: &[u8; 8]| u64::from_le_bytes(*c) as u32;
+        let inside = records.iter().fold(!0u32, |a, c| {
+            let w = (u64::from_le_bytes(*c) >> 32) as u32;
             let (x, y, p) = (w & 0x3fff, (w >> 14) & 0x3fff, w >> 28);
-            inside &= x.wrapping_sub(width) & y.wrapping_sub(height) & p.wrapping_sub(2);
-            back |= ts.wrapping_sub(prev);
-            prev = ts;
-            *e = Event {
-                t_us: epoch + ts,
-                x: x as u16,
-                y: y as u16,
-                p: p as u8,
-            };
-        }
-        if inside >> 31 == 0 || back >> 63 != 0 {
-            out.truncate(before);
+            a & x.wrapping_sub(width) & y.wrapping_sub(height) & p.wrapping_sub(2)
+        });
+        let back = ts(first) < self.last_ts
+            || records
+                .iter()
+                .zip(&records[1..])
+                .fold(false, |b, (c, d)| b | (ts(d) < ts(c)));
+        if inside >> 31 == 0 || back {
             return false;
         }
-        self.last_ts = prev as u32;
-        self.last_t = epoch + prev;
+        // No wrap in the block (checked above): every time is this epoch plus the 32-bit
+        // timestamp.
+        let epoch = self.loops << 32;
+        out.extend(records.iter().map(move |c| {
+            let r = u64::from_le_bytes(*c);
+            let w = (r >> 32) as u32;
+            Event {
+                t_us: epoch + (r & 0xffff_ffff),
+                x: (w & 0x3fff) as u16,
+                y: ((w >> 14) & 0x3fff) as u16,
+                p: (w >> 28) as u8,
+            }
+        }));
+        let last = ts(&records[records.len() - 1]);
+        self.last_ts = last;
+        self.last_t = epoch + u64::from(last);
         true
     }
 

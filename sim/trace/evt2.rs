@@ -28,8 +28,6 @@ pub(crate) struct Evt2Decoder {
     skip_fast: u32,
     /// Consecutive blocks the fast loop gave up on (capped), setting `skip_fast`.
     fast_misses: u32,
-    /// The block's words in the fast loop.
-    words: Box<[u32; BLOCK]>,
     /// Blocks the fast loop decoded, and the exact one.
     #[cfg(test)]
     blocks: (u64, u64),
@@ -77,52 +75,62 @@ struct Run {
     back: u64,
     last: u64,
     base: u64,
-    /// Events of the block so far.
-    len: usize,
+}
+
+/// The number of CD events (type 0 or 1: words below 2^29) at the start of `words`.
+///
+/// Eight words at a time by their OR, which reaches 2^29 exactly when one of them does: a
+/// loop without an early exit inside, which LLVM vectorises; the word itself is searched
+/// only in the group that holds it.
+fn cd_run_len(words: &[[u8; 4]]) -> usize {
+    let (groups, _) = words.as_chunks::<8>();
+    let first = groups
+        .iter()
+        .position(|g| g.iter().fold(0, |a, c| a | u32::from_le_bytes(*c)) >= 0x2000_0000)
+        .map_or(groups.len() * 8, |g| g * 8);
+    words[first..]
+        .iter()
+        .position(|c| u32::from_le_bytes(*c) >= 0x2000_0000)
+        .map_or(words.len(), |k| first + k)
 }
 
 impl Run {
-    /// Decodes the CD events (type 0 or 1) at the start of `words` into `events` and
-    /// returns how many words it took: it stops at the first other word.
+    /// Appends the events of `words`, all CD events (type 0 or 1), to `out`.
     ///
-    /// A function of its own, not inlined, so that its loop has nothing else in it: in one
-    /// loop with the other words' code, LLVM kept values on the stack or shuffled them
-    /// between registers on every event.
+    /// Two passes: the checks first (pixels on the sensor, times not going back: within a
+    /// run the time is the base plus the word's 6 low bits, so it goes back exactly where
+    /// those bits fall, or where the run's first time is below the last event's), folded
+    /// into `inside` and `back` by loops that LLVM vectorises; then one `extend` over the
+    /// words, which writes each event once with neither zeroing nor a capacity check. In
+    /// one fused pass, the state a closure shares with `extend`'s loop lived in memory.
     #[inline(never)]
-    fn events(&mut self, words: &[u32], events: &mut [Event; BLOCK]) -> usize {
-        let Run {
-            width,
-            height,
-            mut inside,
-            mut back,
-            mut last,
-            base,
-            mut len,
-        } = *self;
-        debug_assert!(len + words.len() <= BLOCK);
-        // `len` is at most the words before `words` in the block, so the events left cover
-        // `words`.
-        let mut k = words.len();
-        for (i, (e, &w)) in events[len..].iter_mut().zip(words).enumerate() {
-            if w >= 0x2000_0000 {
-                k = i;
-                break;
-            }
-            let (x, y) = ((w >> 11) & 0x7ff, w & 0x7ff);
-            let t = base + u64::from((w >> 22) & 63);
-            inside &= x.wrapping_sub(width) & y.wrapping_sub(height);
-            back |= t.wrapping_sub(last);
-            last = t;
-            *e = Event {
-                t_us: t,
-                x: x as u16,
-                y: y as u16,
+    fn events(&mut self, words: &[[u8; 4]], out: &mut Vec<Event>) {
+        let (Some(first), Some(end)) = (words.first(), words.last()) else {
+            return;
+        };
+        let (width, height, base) = (self.width, self.height, self.base);
+        let word = |c: &[u8; 4]| u32::from_le_bytes(*c);
+        let low = |c: &[u8; 4]| (word(c) >> 22) & 63;
+        self.inside &= words.iter().fold(!0u32, |a, c| {
+            let w = word(c);
+            a & ((w >> 11) & 0x7ff).wrapping_sub(width) & (w & 0x7ff).wrapping_sub(height)
+        });
+        self.back |= (base + u64::from(low(first))).wrapping_sub(self.last);
+        let down = words
+            .iter()
+            .zip(&words[1..])
+            .fold(false, |d, (c, e)| d | (low(e) < low(c)));
+        self.back |= u64::from(down) << 63;
+        self.last = base + u64::from(low(end));
+        out.extend(words.iter().map(move |c| {
+            let w = word(c);
+            Event {
+                t_us: base + u64::from((w >> 22) & 63),
+                x: ((w >> 11) & 0x7ff) as u16,
+                y: (w & 0x7ff) as u16,
                 p: (w >> 28) as u8,
-            };
-        }
-        len += k;
-        (self.inside, self.back, self.last, self.len) = (inside, back, last, len);
-        k
+            }
+        }));
     }
 }
 
@@ -137,10 +145,6 @@ impl Evt2Decoder {
             last_t: 0,
             skip_fast: 0,
             fast_misses: 0,
-            words: vec![0; BLOCK]
-                .into_boxed_slice()
-                .try_into()
-                .expect("BLOCK words"),
             #[cfg(test)]
             blocks: (0, 0),
         }
@@ -208,9 +212,10 @@ impl Evt2Decoder {
     /// not going back) are folded into sign bits that are tested once, after the block.
     /// The events between two other words (a TIME_HIGH comes every 64 us, a thousand
     /// events apart in a busy scene) go through [`Run::events`], a loop with nothing else
-    /// in it; the other words go to [`Rare::word`], out of line. Events are written in
-    /// place into `out`, grown by a block first, then cut to what the block held. A block with any word the exact loop would treat differently (an
-    /// error, a wrap of TIME_HIGH, an undefined type) is given up.
+    /// in it, found by [`cd_run_len`]; the other words go to [`Rare::word`], out of line.
+    /// The words are read in place from `block` and the events appended to `out`, which is
+    /// cut back when the block is given up: a block with any word the exact loop would
+    /// treat differently (an error, a wrap of TIME_HIGH, an undefined type).
     #[inline(never)]
     fn decode_fast(&mut self, block: &[u8], out: &mut Vec<Event>) -> Option<u64> {
         let (width, height) = (self.width, self.height);
@@ -221,17 +226,9 @@ impl Evt2Decoder {
             other: 0,
             odd: false,
         };
-        let n = (block.len() / 4).min(BLOCK);
-        let words = &mut *self.words;
-        for (w, c) in words.iter_mut().zip(block.chunks_exact(4)) {
-            *w = u32::from_le_bytes([c[0], c[1], c[2], c[3]]);
-        }
+        let (words, _) = block.as_chunks::<4>();
+        let words = &words[..words.len().min(BLOCK)];
         let before = out.len();
-        out.resize(before + BLOCK, Event::default());
-        let Ok(events) = <&mut [Event; BLOCK]>::try_from(&mut out[before..]) else {
-            out.truncate(before);
-            return None;
-        };
         let mut run = Run {
             width,
             height,
@@ -239,23 +236,21 @@ impl Evt2Decoder {
             back: 0,
             last: self.last_t,
             base: rare.base,
-            len: 0,
         };
-        let mut at = 0;
-        while at < n {
-            at += run.events(&words[at..n], events);
-            if let Some(&w) = words[..n].get(at) {
-                rare.word(w);
+        let mut rest = words;
+        while !rest.is_empty() {
+            let k = cd_run_len(rest);
+            run.events(&rest[..k], out);
+            if let Some(c) = rest.get(k) {
+                rare.word(u32::from_le_bytes(*c));
                 run.base = rare.base;
-                at += 1;
+                rest = &rest[k + 1..];
+            } else {
+                rest = &[];
             }
         }
         let Run {
-            inside,
-            back,
-            last,
-            len,
-            ..
+            inside, back, last, ..
         } = run;
         // `back` holds only while every time is below 2^63: far from any wrap count a real
         // file reaches (`loops`), and else the exact loop decides.
@@ -263,7 +258,6 @@ impl Evt2Decoder {
             out.truncate(before);
             return None;
         }
-        out.truncate(before + len);
         self.time_high = rare.time_high;
         self.last_t = last;
         Some(rare.other)
@@ -444,6 +438,35 @@ mod tests {
             bytes.pop();
         }
         bytes
+    }
+
+    /// The grouped search for the end of a run of CD events, against a plain search, with
+    /// the first other word (each type above 1) anywhere in runs of every length around
+    /// the group size, and with none.
+    #[test]
+    fn cd_run_len_finds_the_first_word_that_is_not_a_cd_event() {
+        for len in 0..40 {
+            for stop in (0..=len).rev() {
+                for kind in [0x2u32, 0x8, 0xa, 0xf] {
+                    let words: Vec<[u8; 4]> = (0..len)
+                        .map(|i| {
+                            let w = if i == stop {
+                                kind << 28
+                            } else {
+                                (i as u32 % 2) << 28
+                            };
+                            (w | (0x0fff_ffff & 0x9e37_79b9u32.wrapping_mul(i as u32)))
+                                .to_le_bytes()
+                        })
+                        .collect();
+                    let plain = words
+                        .iter()
+                        .position(|c| u32::from_le_bytes(*c) >> 28 > 1)
+                        .unwrap_or(len);
+                    assert_eq!(cd_run_len(&words), plain, "len {len}, stop {stop}");
+                }
+            }
+        }
     }
 
     proptest! {
