@@ -1116,6 +1116,72 @@ mod tests {
         assert!(spiked.iter().all(|&s| s > 0), "{spiked:?}");
     }
 
+    /// Time-stepped batches integrated and counted as they are sent give exactly what
+    /// batches carrying their events, integrated and counted as each is served, give:
+    /// every count, time and energy of the frame, every layer's spikes and state, and
+    /// every step's trace. On the trained Loihi 2 ball network (`max_terms` steps) on its
+    /// 5-core and mapped layouts (spatial tiles), and on Loihi 1 (event-timed steps, each
+    /// spike sent as it fires; C-order chunks), over frames that make every layer spike.
+    #[test]
+    fn counted_sends_equal_served_batches() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let net = crate::model::load(&root.join("models/ball-loihi2-trained.toml")).unwrap();
+        let (h, w) = (net.input.h, net.input.w);
+        let (mut counted, mut split, mut spiked) = (0, 0, Vec::<u64>::new());
+        for chip in ["loihi2", "loihi"] {
+            let chip = crate::chip::load_path(&root.join(format!("chips/{chip}.toml"))).unwrap();
+            // Loihi 1's axons do not take fc1's fan-in on one core: its 5-core layout only
+            // (which splits each layer by C-order chunks of 1,024 neurons).
+            let p = crate::map::map(&chip, &net, &crate::map::MapOptions::default());
+            assert!(p.ok || chip.name == "loihi", "{:?}", p.violations);
+            let mut layouts = vec![Layout::sequential(&chip, &net).unwrap()];
+            if p.ok {
+                layouts.push(crate::experiment::layout_of(&chip, &net, &p).unwrap());
+            }
+            for layout in layouts {
+                let opts = RunOptions {
+                    steps: 12,
+                    ..RunOptions::default()
+                };
+                let eng = Engine::new(&chip, &net, &layout, &opts).unwrap();
+                for (l, pl) in eng.prog.iter().enumerate() {
+                    if sim::counted_at_send(&eng, l) {
+                        counted += 1;
+                        split += usize::from(pl.slots.len() > 1);
+                    }
+                }
+                let all = eng.trace_mask(None).unwrap();
+                for (cy, cx, r) in [(30.0f64, 34.0f64, 3.0f64), (40.0, 10.0, 8.0)] {
+                    let px: Vec<bool> = (0..h * w)
+                        .map(|i| {
+                            let (y, x) = ((i / w) as f64, (i % w) as f64);
+                            (y - cy).hypot(x - cx) <= r || (i * 7919) % 97 == 0
+                        })
+                        .collect();
+                    let frame = Frame::from_binary(h, w, &px).unwrap();
+                    let run = |served: bool| {
+                        sim::force_served(served);
+                        let r = eng.simulate_traced(Stimulus::Repeat(&frame), true, &all);
+                        sim::force_served(false);
+                        r.unwrap()
+                    };
+                    let (served, sent) = (run(true), run(false));
+                    assert_eq!(format!("{served:?}"), format!("{sent:?}"), "{}", chip.name);
+                    spiked.resize(served.stats.layers.len(), 0);
+                    for (k, l) in served.stats.layers.iter().enumerate() {
+                        spiked[k] += l.counts.spikes;
+                    }
+                }
+            }
+        }
+        // Not vacuous: most layers counted as sent, split ones among them, all spiking.
+        assert!(
+            counted >= 12 && split >= 4,
+            "{counted} counted, {split} split"
+        );
+        assert!(spiked.iter().all(|&s| s > 0), "{spiked:?}");
+    }
+
     /// The reach table's entry of every input and slot equals the walk over the event's
     /// spans it replaces (neurons of the slot reached; their weights in whole words plus
     /// the axon's entry), on each family's ball network, on sequential and mapped layouts
@@ -1124,7 +1190,7 @@ mod tests {
     #[test]
     fn reach_tables_equal_the_walk_over_each_event() {
         let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-        let (mut tabled, mut split) = (0, 0);
+        let (mut tabled, mut split, mut singles) = (0, 0, 0);
         for (chip, model) in [
             ("loihi2", "ball-loihi2"),
             ("loihi", "ball-loihi2"),
@@ -1165,6 +1231,25 @@ mod tests {
                             );
                             slots_reached += usize::from(reach > 0);
                         }
+                        // The row, its non-zero entries and the single row of a table
+                        // whose inputs all share one are the same entries.
+                        let row: Vec<(u32, u32)> =
+                            (0..pl.slots.len()).map(|s| rt.at(idx, s)).collect();
+                        assert_eq!(rt.row(idx), &row[..]);
+                        let hits: Vec<(u32, u32, u32)> = rt
+                            .hits(idx)
+                            .iter()
+                            .map(|h| (h.slot, h.reach, h.reads))
+                            .collect();
+                        let nonzero: Vec<(u32, u32, u32)> = (0..pl.slots.len())
+                            .filter(|&s| row[s].0 > 0)
+                            .map(|s| (s as u32, row[s].0, row[s].1))
+                            .collect();
+                        assert_eq!(hits, nonzero, "{} {} input {idx}", chip.name, hw.name);
+                        if let Some(single) = rt.single_row() {
+                            assert_eq!(single, &row[..]);
+                            singles += 1;
+                        }
                         multi |= slots_reached > 1;
                     }
                     split += usize::from(multi);
@@ -1173,8 +1258,8 @@ mod tests {
         }
         // Not vacuous: tables on most layers, and some whose inputs reach several slots.
         assert!(
-            tabled >= 10 && split >= 2,
-            "{tabled} layers with a table, {split} split"
+            tabled >= 10 && split >= 2 && singles > 0,
+            "{tabled} layers with a table, {split} split, {singles} inputs of single rows"
         );
     }
 

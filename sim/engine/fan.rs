@@ -94,6 +94,21 @@ pub(crate) struct Reach {
     /// whole words, plus the axon's entry (0 where nothing is reached, or without a
     /// step model).
     tab: Vec<(u32, u32)>,
+    /// The entries of `tab` that reach any neuron, row by row: those of row `r` at
+    /// `hits[hit_off[r]..hit_off[r + 1]]`, in slot order.
+    hit_off: Vec<u32>,
+    hits: Vec<Hit>,
+}
+
+/// A slot that an input event reaches, with what it costs there: an entry of [`Reach`]'s
+/// table that is not zero.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Hit {
+    pub slot: u32,
+    /// Neurons of the slot reached.
+    pub reach: u32,
+    /// Synapse-memory words read (0 without a step model).
+    pub reads: u32,
 }
 
 impl Reach {
@@ -139,10 +154,27 @@ impl Reach {
                 tab.push((u32::try_from(reach).ok()?, u32::try_from(reads).ok()?));
             }
         }
+        let mut hit_off = Vec::with_capacity(per + 1);
+        let mut hits = Vec::new();
+        hit_off.push(0);
+        for row in tab.chunks_exact(nslots.max(1)) {
+            for (s, &(reach, reads)) in row.iter().enumerate() {
+                if reach > 0 {
+                    hits.push(Hit {
+                        slot: s as u32,
+                        reach,
+                        reads,
+                    });
+                }
+            }
+            hit_off.push(u32::try_from(hits.len()).ok()?);
+        }
         Some(Reach {
             per: DivBy::new(per),
             nslots,
             tab,
+            hit_off,
+            hits,
         })
     }
 
@@ -150,6 +182,29 @@ impl Reach {
     #[inline]
     pub fn at(&self, idx: usize, s: usize) -> (u32, u32) {
         self.tab[self.per.rem(idx) * self.nslots + s]
+    }
+
+    /// The slots an event at input `idx` reaches, in slot order, with its cost on each:
+    /// the entries of the event's row that are not zero, so that a walk over them costs
+    /// one step per core the event is sent to, however many cores hold the layer.
+    #[inline]
+    pub fn hits(&self, idx: usize) -> &[Hit] {
+        let r = self.per.rem(idx);
+        &self.hits[self.hit_off[r] as usize..self.hit_off[r + 1] as usize]
+    }
+
+    /// `(neurons reached, words read)` on every slot, in slot order, of an event at input
+    /// `idx`.
+    #[inline]
+    pub fn row(&self, idx: usize) -> &[(u32, u32)] {
+        let r = self.per.rem(idx) * self.nslots;
+        &self.tab[r..r + self.nslots]
+    }
+
+    /// [`Self::row`] where every input has the same one (a linear layer's table).
+    #[inline]
+    pub fn single_row(&self) -> Option<&[(u32, u32)]> {
+        (self.tab.len() == self.nslots).then_some(&self.tab[..])
     }
 
     /// Whether an event at input `idx` reaches slot `s`.

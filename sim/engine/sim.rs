@@ -22,6 +22,8 @@ use crate::io::{LayerTrace, StepTrace};
 use crate::neuron::dynapcnn::LANES;
 use crate::neuron::{Arith, HwLayer, HwNeuron};
 use crate::report::{CoreStat, FrameStats, LayerStat, LinkStat, SynapseKind};
+#[cfg(test)]
+pub(super) use accumulate::counted_at_send;
 use accumulate::Tally;
 use chip::Pending;
 
@@ -56,6 +58,15 @@ struct Avx2(pulp::x86::V3);
 #[cfg(test)]
 thread_local! {
     static PORTABLE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+    static SERVED: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Tests: this thread's time-stepped runs send every batch with its events, integrated and
+/// counted as each is served (`true`), instead of integrated and counted as they are sent
+/// where the engine can ([`Sim::integrate_sent`], `false`).
+#[cfg(test)]
+pub(super) fn force_served(on: bool) {
+    SERVED.with(|p| p.set(on));
 }
 
 /// Tests: the kernels of this thread's runs take the portable path (`true`) or the
@@ -696,6 +707,30 @@ impl<'a> Sim<'a> {
             if tallied {
                 self.tallies(l, input);
             }
+            if spacing == 0 && !input.is_empty() && self.counted_at_send(l) {
+                // Time-stepped: integrated now, each slot's batch of the spikes that reach
+                // it counted (see `integrate_sent`).
+                self.integrate_sent(l, input);
+                for s in 0..eng.prog[l].slots.len() {
+                    let k = self.tally[s];
+                    if k.packets == 0 {
+                        continue;
+                    }
+                    self.q.push(
+                        start,
+                        Phase::Deliver,
+                        Ev::Batch {
+                            layer: l,
+                            slot: s,
+                            events: Vec::new(),
+                            groups: Vec::new(),
+                            tally: Some(k),
+                        },
+                    );
+                    self.ls[l].pending += 1;
+                }
+                continue;
+            }
             for s in 0..eng.prog[l].slots.len() {
                 if spacing > 0 {
                     // One packet per event: a pixel's count becomes that many events.
@@ -908,6 +943,31 @@ impl<'a> Sim<'a> {
         let mut buckets = std::mem::take(&mut self.buckets);
         for &h in &eng.hw.layers[l].outputs {
             let nh = eng.prog[h].slots.len();
+            if self.counted_at_send(h) {
+                // Integrated now; each slot's batch carries its counts only.
+                self.integrate_sent(h, &events);
+                for hs in 0..nh {
+                    let k = self.tally[hs];
+                    if k.packets == 0 {
+                        continue;
+                    }
+                    let path = &eng.dests[l][s][base + hs].path;
+                    let arrival = self.route(l, s, path, depart, k.packets);
+                    self.q.push(
+                        arrival,
+                        Phase::Deliver,
+                        Ev::Batch {
+                            layer: h,
+                            slot: hs,
+                            events: Vec::new(),
+                            groups: Vec::new(),
+                            tally: Some(k),
+                        },
+                    );
+                }
+                base += nh;
+                continue;
+            }
             buckets.resize_with(buckets.len().max(nh), Vec::new);
             match &eng.fans[h] {
                 Fan::All => {

@@ -269,13 +269,15 @@ fn add_event_with(k: impl Unit32, p: &PLayer, acc: &mut [i32], idx: usize, val: 
 }
 
 /// What one batch costs one slot of its consumer layer: the synaptic operations its
-/// neurons see, the events that reach its filters (each costs an Akida NP weight reads) and
-/// the messages it stands for.
-#[derive(Debug, Clone, Copy, Default)]
+/// neurons see, the events that reach its filters (each costs an Akida NP weight reads),
+/// the messages it stands for and the synapse-memory words it reads (`max_terms` step
+/// model; 0 otherwise).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub(super) struct Tally {
-    syn: u64,
-    hits: u64,
-    packets: u64,
+    pub(super) syn: u64,
+    pub(super) hits: u64,
+    pub(super) packets: u64,
+    pub(super) reads: u64,
 }
 
 /// `row += w * v` over 16-bit weights whose products with `v` fit 16 bits (the caller
@@ -467,6 +469,16 @@ fn table_sums(
     (syn, hits, reads)
 }
 
+/// Whether the batches `eng` sends to layer `h` are integrated and counted as they are
+/// sent (see [`Sim::counted_at_send`]).
+pub(in crate::engine) fn counted_at_send(eng: &crate::engine::Engine, h: usize) -> bool {
+    eng.targeted
+        && eng.mode == Mode::Stepped
+        && eng.hw.arith != Arith::Dynapcnn
+        && eng.prog[h].grouped.is_none()
+        && eng.reach[h].is_some()
+}
+
 impl Sim<'_> {
     /// Whether batches are counted once per consumer layer as they are sent
     /// ([`Self::tallies`]): the layer-by-layer dataflow, where every slot receives every
@@ -577,6 +589,79 @@ impl Sim<'_> {
         self.tally = tally;
     }
 
+    /// Whether the batches sent to layer `h` are integrated and counted as they are sent
+    /// ([`Self::integrate_sent`]): time-stepped, with each spike sent to the cores it
+    /// reaches, one synaptic operation per neuron reached (no spike counts) and a reach
+    /// table for the counts (so not a grouped convolution, whose batches
+    /// [`Self::serve_acc`] walks).
+    pub(super) fn counted_at_send(&self, h: usize) -> bool {
+        #[cfg(test)]
+        if super::SERVED.with(|p| p.get()) {
+            return false;
+        }
+        counted_at_send(self.eng, h)
+    }
+
+    /// Time-stepped: adds `events`, sent to layer `h`, into its next step's input, and
+    /// counts into `self.tally`, per slot of `h`, what the events sent to that slot will
+    /// cost it when they arrive (the sums [`Self::serve_acc`]'s table lookups give).
+    ///
+    /// Done as they are sent because a step's input is read only at the next step, once
+    /// every batch of this one has arrived, and wrapping integer sums do not depend on the
+    /// order: an event's rows are added once, however many cores it reaches, and the
+    /// batches queued per slot carry only their counts. What a split layer then pays per
+    /// event is one table entry per slot it reaches (the messages the chip sends), and a
+    /// linear layer's whole batch one entry per slot, instead of a copy of the event per
+    /// slot and a pass of every slot over its copies to find the ones it leads.
+    pub(super) fn integrate_sent(&mut self, h: usize, events: &[Msg]) {
+        let eng = self.eng;
+        let p = &eng.prog[h];
+        let mut tally = std::mem::take(&mut self.tally);
+        tally.clear();
+        tally.resize(p.slots.len(), Tally::default());
+        if let Some(rt) = &eng.reach[h] {
+            let n = events.len() as u64;
+            if let (Fan::All, Some(row)) = (&eng.fans[h], rt.single_row()) {
+                // A linear layer: every event goes to every slot, each the same neurons.
+                for (t, &(reach, rd)) in tally.iter_mut().zip(row) {
+                    *t = Tally {
+                        syn: u64::from(reach) * n,
+                        hits: if reach > 0 { n } else { 0 },
+                        packets: n,
+                        reads: u64::from(rd) * n,
+                    };
+                }
+            } else if let Fan::All = &eng.fans[h] {
+                // Every event reaches every slot (a layer split by channels): its row whole.
+                let ns = tally.len();
+                let tl = &mut tally[..ns];
+                for &(idx, _) in events {
+                    // Both `ns` long, so the loop needs no bounds checks.
+                    let row = &rt.row(idx as usize)[..ns];
+                    for k in 0..ns {
+                        tl[k].syn += u64::from(row[k].0);
+                        tl[k].reads += u64::from(row[k].1);
+                    }
+                }
+                tally.iter_mut().for_each(|t| (t.hits, t.packets) = (n, n));
+            } else {
+                // An event is sent to exactly the slots it reaches (the engine's `Fan`
+                // tables are built from the same entries), so each is a message and a hit.
+                for &(idx, _) in events {
+                    for h in rt.hits(idx as usize) {
+                        let t = &mut tally[h.slot as usize];
+                        t.syn += u64::from(h.reach);
+                        t.packets += 1;
+                        t.reads += u64::from(h.reads);
+                    }
+                }
+                tally.iter_mut().for_each(|t| t.hits = t.packets);
+            }
+        }
+        add_led(p, &mut self.ls[h].acc_next, events, &Fan::All, 0);
+        self.tally = tally;
+    }
+
     /// Integrates a batch into the layer's accumulator (all modes but the chip rule);
     /// `tally`: its counts for this slot, worked out as it was sent ([`Self::tallies`]),
     /// when only slot 0 does the arithmetic.
@@ -591,10 +676,11 @@ impl Sim<'_> {
         if let Some(k) = tally {
             let eng = self.eng;
             let p = &eng.prog[l];
-            if s == 0 {
+            // Time-stepped batches counted as sent carry no events: their arithmetic is done.
+            if s == 0 && !events.is_empty() {
                 accumulate(p, &mut self.ls[l].acc, events);
             }
-            self.charge_served(t, l, s, k, 0);
+            self.charge_served(t, l, s, k);
             return;
         }
         let eng = self.eng;
@@ -739,14 +825,24 @@ impl Sim<'_> {
             }
         }
         let packets = self.packets(events);
-        let k = Tally { syn, hits, packets };
-        self.charge_served(t, l, s, k, reads);
+        let k = Tally {
+            syn,
+            hits,
+            packets,
+            reads,
+        };
+        self.charge_served(t, l, s, k);
     }
 
     /// Charges slot `s` of layer `l` the service of a batch that arrived at `t`: what `k`
-    /// counts, plus `reads` weight words (`max_terms` step model).
-    fn charge_served(&mut self, t: Ps, l: usize, s: usize, k: Tally, reads: u64) {
-        let Tally { syn, hits, packets } = k;
+    /// counts, its weight words read included (`max_terms` step model).
+    fn charge_served(&mut self, t: Ps, l: usize, s: usize, k: Tally) {
+        let Tally {
+            syn,
+            hits,
+            packets,
+            reads,
+        } = k;
         let eng = self.eng;
         let slot = eng.prog[l].slots[s];
         let work = match eng.akida_cost.get(l) {
