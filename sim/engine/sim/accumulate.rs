@@ -272,7 +272,7 @@ fn add_event_with(k: impl Unit32, p: &PLayer, acc: &mut [i32], idx: usize, val: 
 /// neurons see, the events that reach its filters (each costs an Akida NP weight reads),
 /// the messages it stands for and the synapse-memory words it reads (`max_terms` step
 /// model; 0 otherwise).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default)]
 pub(super) struct Tally {
     pub(super) syn: u64,
     pub(super) hits: u64,
@@ -648,11 +648,11 @@ impl Sim<'_> {
                 // An event is sent to exactly the slots it reaches (the engine's `Fan`
                 // tables are built from the same entries), so each is a message and a hit.
                 for &(idx, _) in events {
-                    for h in rt.hits(idx as usize) {
-                        let t = &mut tally[h.slot as usize];
-                        t.syn += u64::from(h.reach);
+                    for hit in rt.hits(idx as usize) {
+                        let t = &mut tally[hit.slot as usize];
+                        t.syn += u64::from(hit.reach);
                         t.packets += 1;
-                        t.reads += u64::from(h.reads);
+                        t.reads += u64::from(hit.reads);
                     }
                 }
                 tally.iter_mut().for_each(|t| t.hits = t.packets);
