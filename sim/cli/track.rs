@@ -10,6 +10,7 @@ use super::map::{load_chip, load_model_dt, resolve_model, DEFAULT_PAIRS};
 use super::run::{layout_of, DEFAULT_TRACE};
 use super::Outcome;
 use neurochip::engine::{DynapRule, Engine, RunOptions};
+use neurochip::experiment::paper_steps;
 use neurochip::map::{self, AkidaMode, MapOptions};
 use neurochip::trace::truth::{gt_beside, GroundTruth};
 use neurochip::trace::{OpenOptions, Reader};
@@ -35,7 +36,9 @@ pub struct TrackArgs {
     /// Most frames in view to track.
     #[arg(long, default_value_t = 100_000, value_parser = super::at_least_one)]
     pub frames: usize,
-    /// Time steps per inference (default: 20 on Loihi, 1 elsewhere).
+    /// Time steps per inference. Default: the seed paper's protocol for the chip and rule
+    /// (`experiment::paper_steps`, as `table` and `compare` use: DynapCNN / Speck 8 with the
+    /// chip rule and 1 with the sinabs rule, Akida 1, Loihi 2 20).
     #[arg(long)]
     pub steps: Option<usize>,
     /// DynapCNN neuron rule: `chip` (default) or `sinabs`. With `--chip`, an error on chips
@@ -63,6 +66,9 @@ pub(super) struct TrackRow {
     /// Whether the chip takes the network; when not, `violations` says why.
     pub ok: bool,
     violations: Vec<String>,
+    /// Time steps per inference the chip ran (`--steps`, else the paper's protocol for
+    /// the chip and rule); null when the chip rejects the network.
+    pub steps: Option<usize>,
     #[serde(flatten)]
     pub track: Option<Track>,
 }
@@ -148,16 +154,17 @@ pub(super) fn tracks(a: &TrackArgs) -> anyhow::Result<(PathBuf, PathBuf, Vec<Tra
                     .iter()
                     .map(|v| v.message.clone())
                     .collect(),
+                steps: None,
                 track: None,
             });
             continue;
         }
         let layout = layout_of(&chip, &net, &placement)?;
+        // The paper's protocol per chip and rule, so that the closed loop is measured the
+        // way `table`'s teacher-forced rows are.
+        let steps = a.steps.unwrap_or_else(|| paper_steps(&chip, rule));
         let opts = RunOptions {
-            steps: a.steps.unwrap_or(match chip.family {
-                neurochip::chip::Family::Loihi(_) => 20,
-                _ => 1,
-            }),
+            steps,
             dynapcnn_rule: rule,
             // The chip never resets its neurons between inputs: a stream by default.
             carry_state: !a.reset_per_frame,
@@ -188,6 +195,7 @@ pub(super) fn tracks(a: &TrackArgs) -> anyhow::Result<(PathBuf, PathBuf, Vec<Tra
             model: net.name.clone(),
             ok: true,
             violations: Vec::new(),
+            steps: Some(steps),
             track: Some(t),
         });
     }
@@ -224,9 +232,10 @@ fn print_tracks(
             }
         );
         println!(
-            "{:<10} {:<24} {:>7} {:>7} {:>7} {:>11} {:>11} {:>7} {:>13}",
+            "{:<10} {:<24} {:>5} {:>7} {:>7} {:>7} {:>11} {:>11} {:>7} {:>13}",
             "chip",
             "model",
+            "steps",
             "frames",
             "starts",
             "silent",
@@ -238,9 +247,10 @@ fn print_tracks(
         for r in &rows {
             match &r.track {
                 Some(t) => println!(
-                    "{:<10} {:<24} {:>7} {:>7} {:>7} {:>11} {:>11} {:>7} {:>13}",
+                    "{:<10} {:<24} {:>5} {:>7} {:>7} {:>7} {:>11} {:>11} {:>7} {:>13}",
                     r.chip,
                     r.model,
+                    r.steps.map(|s| s.to_string()).unwrap_or_default(),
                     t.frames,
                     t.starts,
                     t.silent_frames,
@@ -269,6 +279,7 @@ fn print_tracks(
             }
         }
         println!("columns: error = tracker to ball over tracked frames (a silent output holds the position); answered = over frames with an answer only;");
+        println!("steps: time steps per inference (--steps, else the paper's protocol for the chip and rule).");
         println!("lost: frames more than half the ROI from the ball; starts: trajectories begun on their ground-truth start region.");
     }
     Ok(if ok { Outcome::Ok } else { Outcome::Rejected })

@@ -158,6 +158,31 @@ fn track_cli_runs_the_shipped_detectors() {
     assert!(st["idle_windows"].as_u64().unwrap() > 0, "{st}");
     // Akida and Loihi 2 frames are independent inferences: no state object.
     assert!(tracks[1]["state"].is_null());
+    // The default step count is the paper's protocol (Table I), as in `table`: the chip
+    // rule's 8 presentations on Speck, Akida 1, Loihi 2 20.
+    let steps: Vec<_> = tracks.iter().map(|t| t["steps"].as_u64()).collect();
+    assert_eq!(steps, vec![Some(8), Some(1), Some(20)]);
+    // The sinabs rule's protocol is 1 step; an explicit --steps wins over the default.
+    for (args, want) in [
+        (&["--dynapcnn-rule", "sinabs"][..], 1),
+        (&["--steps", "3"][..], 3),
+    ] {
+        let mut a = vec![
+            "track",
+            "--frames",
+            "5",
+            "--chip",
+            "speck2f",
+            "--model",
+            "models/ball-dynapcnn-trained.toml",
+            "--json",
+        ];
+        a.extend_from_slice(args);
+        let r = neurochip(&a);
+        assert_eq!(r.code, 0, "{}", r.stderr);
+        let j: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
+        assert_eq!(j["tracks"][0]["steps"], want, "{args:?}");
+    }
     let r = neurochip(&[
         "track",
         "--frames",
