@@ -76,6 +76,15 @@ pub struct TrainConfig {
     /// pooling, as the chip routes events), in loss units per synop; 0 leaves it out.
     /// ASSUMPTION: the paper names the term but not its weight, so the default is 0 (off).
     pub synops_weight: f32,
+    /// DynapCNN chip-rule stage ([`chip_rule`]): weight W of the sinabs rule's loss in the
+    /// stage's loss, which is then the chip rule's loss plus W times the sinabs stage's loss
+    /// (its forward pass and loss, [`Trainer::gradient`], on the same shifted sample), so
+    /// that tuning the network for the chip's rule does not drift it away from sinabs's;
+    /// above 0 the stage also keeps the epoch whose larger validation error of the two
+    /// rules is the lowest. 0 (the default) is the chip rule's loss alone, with the same
+    /// bits as before the option existed. ASSUMPTION: no source gives a weight; it is
+    /// chosen on the validation recording.
+    pub chip_rule_sinabs_weight: f32,
     /// How the learning rate changes from epoch to epoch ([`LrSchedule::Constant`]: `lr`
     /// throughout, the trainers' behaviour before schedules existed).
     pub lr_schedule: LrSchedule,
@@ -165,6 +174,7 @@ impl Default for TrainConfig {
             shift_sigma_px: 0.0,
             weight_max_penalty: 0.0,
             synops_weight: 0.0,
+            chip_rule_sinabs_weight: 0.0,
             lr_schedule: LrSchedule::Constant,
         }
     }

@@ -72,6 +72,12 @@ pub struct TrainArgs {
     /// bumps) or `softmax` (cross-entropy of each population's softmax over its rates).
     #[arg(long, default_value = "softmax", value_parser = ["mse", "softmax"])]
     pub chip_rule_loss: String,
+    /// DynapCNN: weight W of the sinabs rule's loss in the chip-rule stage: the stage's loss
+    /// is the chip rule's plus W times the sinabs stage's on the same batch, and above 0 the
+    /// kept epoch is the one whose larger validation error of the two rules is the lowest
+    /// (`train::chip_rule`). 0 (the default): the chip rule's loss and error alone.
+    #[arg(long, default_value_t = 0.0)]
+    pub chip_rule_sinabs_weight: f32,
     /// Train on every K-th training frame (consecutive 1 ms frames are nearly alike).
     /// Default: 1, on Loihi 4 (its training runs every frame for 20 steps).
     #[arg(long, value_parser = super::at_least_one)]
@@ -148,6 +154,11 @@ struct ChipRuleStage {
     steps: usize,
     /// Adam learning rate.
     lr: f32,
+    /// Weight of the sinabs rule's loss in the stage's loss (`--chip-rule-sinabs-weight`).
+    sinabs_weight: f32,
+    /// What the kept epoch was chosen on: `chip_rule_error` (weight 0) or
+    /// `max_of_chip_rule_and_sinabs_error`.
+    criterion: &'static str,
     /// Epoch 0 (the sinabs-trained start) first, then each trained epoch.
     epochs: Vec<ChipEpochStat>,
     /// The epoch whose weights were kept (0: the stage did not improve on its start).
@@ -356,6 +367,10 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
         "--synops-weight must be a number >= 0"
     );
     anyhow::ensure!(
+        a.chip_rule_sinabs_weight.is_finite() && a.chip_rule_sinabs_weight >= 0.0,
+        "--chip-rule-sinabs-weight must be a number >= 0"
+    );
+    anyhow::ensure!(
         a.shift_sigma_px.is_finite() && a.shift_sigma_px >= 0.0,
         "--shift-sigma-px must be a number >= 0"
     );
@@ -472,6 +487,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
         shift_sigma_px: a.shift_sigma_px,
         weight_max_penalty: a.weight_max_penalty,
         synops_weight: a.synops_weight,
+        chip_rule_sinabs_weight: a.chip_rule_sinabs_weight,
         ..TrainConfig::default()
     };
     if !a.json {
@@ -561,10 +577,14 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
                         .loss
                         .map(|l| format!("{l:9.5}"))
                         .unwrap_or_else(|| "        -".into());
+                    let sv = e
+                        .val_sinabs_error_px
+                        .map(|v| format!("{v:.2} px"))
+                        .unwrap_or_else(|| "-".into());
                     pb.suspend(|| {
                         println!(
-                            "  chip-rule epoch {:3}  loss {loss}  validation error {v} (chip rule, {chip_steps} steps, {} silent)",
-                            e.epoch, e.val_silent_frames
+                            "  chip-rule epoch {:3}  loss {loss}  validation error {v} (chip rule, {chip_steps} steps, {} silent), {sv} (sinabs rule, {} silent)",
+                            e.epoch, e.val_silent_frames, e.val_sinabs_silent_frames
                         )
                     });
                 }
@@ -574,6 +594,12 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
             chip_stage = Some(ChipRuleStage {
                 steps: chip_steps,
                 lr: ccfg.lr,
+                sinabs_weight: ccfg.chip_rule_sinabs_weight,
+                criterion: if ccfg.chip_rule_sinabs_weight > 0.0 {
+                    "max_of_chip_rule_and_sinabs_error"
+                } else {
+                    "chip_rule_error"
+                },
                 epochs: stats,
                 best_epoch: best,
             });
@@ -881,11 +907,19 @@ fn print_summary(
         );
         if let Some(c) = &r.chip_rule_stage {
             println!(
-                "chip-rule stage: epoch {} of {} kept ({} steps, Adam {})",
+                "chip-rule stage: epoch {} of {} kept ({} steps, Adam {}, {})",
                 c.best_epoch,
                 c.epochs.len().saturating_sub(1),
                 c.steps,
-                c.lr
+                c.lr,
+                if c.sinabs_weight > 0.0 {
+                    format!(
+                        "loss + {} x the sinabs rule's, kept on the larger of the two rules' errors",
+                        c.sinabs_weight
+                    )
+                } else {
+                    "kept on the chip rule's error".to_string()
+                }
             );
         }
     } else if flav == Flavour::Loihi {

@@ -20,6 +20,14 @@
 //! threshold; where the one-spike rule or the event order makes a layer fire otherwise,
 //! the next layer's gradient sees what it actually fired.
 //!
+//! With `TrainConfig::chip_rule_sinabs_weight` W above 0 the loss is joint: the chip rule's
+//! loss plus W times the sinabs stage's ([`Trainer::gradient`]: the float multi-spike
+//! forward pass and its loss on the same shifted sample), the gradients summed likewise,
+//! and the kept epoch is the one whose larger validation error of the two rules (the chip
+//! rule over the stage's presentations, and sinabs's rule on the network as the chip
+//! quantises it, one step from rest) is the lowest: a network good under both rules, not
+//! the best for one at the other's cost. W = 0 is the chip rule's loss and error alone.
+//!
 //! Deterministic as the sinabs trainer: shuffles and shifts from the seeded stream, per-sample
 //! gradients in parallel summed in sample order, so the weights are the same bytes for any
 //! thread count.
@@ -34,7 +42,7 @@ use super::{
     TrainConfig, TrainError, Trainer,
 };
 use crate::chip::{ChipSpec, Family};
-use crate::io::MAX_INPUT_COUNT;
+use crate::io::{Frame, MAX_INPUT_COUNT};
 use crate::model::Network;
 use crate::neuron::dynapcnn::{event, IfParams};
 use crate::neuron::{HwLayer, HwNet, HwNeuron, Synapses};
@@ -150,6 +158,19 @@ pub struct ChipEpochStat {
     pub val_answered_error_px: Option<f64>,
     /// Validation frames with a silent x or y population.
     pub val_silent_frames: usize,
+    /// Sinabs-rule validation error, px, of the network as the chip quantises it (one
+    /// step of the multi-spike rule from rest, the dense reference, as the engine's
+    /// sinabs rule), silent readouts scored as answering pixel 0; null without validation
+    /// samples.
+    pub val_sinabs_error_px: Option<f64>,
+    /// The same over the answered frames only, as the engine's reports score them.
+    pub val_sinabs_answered_error_px: Option<f64>,
+    /// Validation frames with a silent x or y population under the sinabs rule.
+    pub val_sinabs_silent_frames: usize,
+    /// What the stage chooses its kept epoch on (the lowest): `val_error_px` when
+    /// `chip_rule_sinabs_weight` is 0, else the larger of `val_error_px` and
+    /// `val_sinabs_error_px`.
+    pub val_score_px: Option<f64>,
 }
 
 /// The loss of the chip-rule stage.
@@ -343,8 +364,25 @@ impl ChipRuleTrainer {
         ChipForward { spikes, output }
     }
 
+    /// One sample's loss and gradient with respect to [`Self::params`]: the chip rule's
+    /// (its forward pass on `hw`, the surrogate backward) plus, with
+    /// `cfg.chip_rule_sinabs_weight` W above 0, W times the sinabs stage's loss and
+    /// gradient on the same sample.
+    pub fn loss_and_gradient(&self, hw: &HwNet, s: &Sample, cfg: &TrainConfig) -> (f64, Vec<f32>) {
+        let (mut loss, mut grad) = self.chip_gradient(hw, s, cfg);
+        let w = cfg.chip_rule_sinabs_weight;
+        if w > 0.0 {
+            let (ls, gs) = self.base.gradient(s, cfg);
+            loss += w as f64 * ls;
+            for (a, &b) in grad.iter_mut().zip(&gs) {
+                *a += w * b;
+            }
+        }
+        (loss, grad)
+    }
+
     /// One sample's loss and gradient with the chip rule's forward pass on `hw`.
-    fn gradient(&self, hw: &HwNet, s: &Sample, cfg: &TrainConfig) -> (f64, Vec<f32>) {
+    fn chip_gradient(&self, hw: &HwNet, s: &Sample, cfg: &TrainConfig) -> (f64, Vec<f32>) {
         let fw = self.chip_forward(hw, &s.input);
         let mut fixed: Vec<Option<Vec<f32>>> = vec![None; self.base.stages.len()];
         let inv = 1.0 / self.steps as f32;
@@ -393,26 +431,82 @@ impl ChipRuleTrainer {
         (all, ans, silent)
     }
 
+    /// Sinabs-rule error over `samples` on `hw` (one step of the multi-spike rule from
+    /// rest, the dense reference: the engine's sinabs rule): `(mean with silent readouts
+    /// scored as answering pixel 0, mean over the answered, silent frames)`; errors summed
+    /// in sample order.
+    pub fn sinabs_error(
+        &self,
+        hw: &HwNet,
+        samples: &[Sample],
+    ) -> Result<(f64, Option<f64>, usize), TrainError> {
+        if samples.is_empty() {
+            return Ok((0.0, None, 0));
+        }
+        let per: Vec<Result<(f64, bool), TrainError>> = samples
+            .par_iter()
+            .map(|s| {
+                let data: Vec<u32> = s
+                    .input
+                    .iter()
+                    .map(|&v| (v.max(0.0) as u32).min(MAX_INPUT_COUNT))
+                    .collect();
+                let frame = Frame::new(hw.input, data)
+                    .map_err(|e| TrainError::Data(format!("validation frame: {e}")))?;
+                let traces = crate::dense::run(hw, &frame, 1)
+                    .map_err(|e| TrainError::Data(format!("validation frame: {e}")))?;
+                let out: Vec<f32> = traces
+                    .last()
+                    .map(|t| t.output.iter().map(|&c| c as f32).collect())
+                    .unwrap_or_default();
+                let (x, y) = out.split_at(out.len() / 2);
+                let answered = x.iter().any(|&c| c > 0.0) && y.iter().any(|&c| c > 0.0);
+                Ok((px_error(super::decode(&out), s.target), answered))
+            })
+            .collect();
+        let per = per.into_iter().collect::<Result<Vec<_>, _>>()?;
+        let all = per.iter().map(|p| p.0).sum::<f64>() / per.len() as f64;
+        let answered: Vec<f64> = per.iter().filter(|p| p.1).map(|p| p.0).collect();
+        let silent = per.len() - answered.len();
+        let ans =
+            (!answered.is_empty()).then(|| answered.iter().sum::<f64>() / answered.len() as f64);
+        Ok((all, ans, silent))
+    }
+
     fn val_stat(
         &self,
         epoch: usize,
         loss: Option<f64>,
         val: &[Sample],
+        cfg: &TrainConfig,
     ) -> Result<ChipEpochStat, TrainError> {
         let hw = self.hw()?;
         let (v, a, silent) = self.chip_error(&hw, val);
+        let (sv, sa, ssilent) = self.sinabs_error(&hw, val)?;
+        let some = !val.is_empty();
+        let score = if cfg.chip_rule_sinabs_weight > 0.0 {
+            v.max(sv)
+        } else {
+            v
+        };
         Ok(ChipEpochStat {
             epoch,
             loss,
-            val_error_px: (!val.is_empty()).then_some(v),
+            val_error_px: some.then_some(v),
             val_answered_error_px: a,
             val_silent_frames: silent,
+            val_sinabs_error_px: some.then_some(sv),
+            val_sinabs_answered_error_px: sa,
+            val_sinabs_silent_frames: ssilent,
+            val_score_px: some.then_some(score),
         })
     }
 
     /// Fine-tunes for `cfg.epochs` epochs with Adam, the network quantised afresh for every
-    /// batch; keeps the parameters of the epoch with the lowest chip-rule validation error,
-    /// the starting network (epoch 0) included, and returns every epoch's figures (epoch 0
+    /// batch; keeps the parameters of the epoch with the lowest validation score
+    /// ([`ChipEpochStat::val_score_px`]: the chip-rule error, or with
+    /// `cfg.chip_rule_sinabs_weight` above 0 the larger of the two rules' errors), the
+    /// starting network (epoch 0) included, and returns every epoch's figures (epoch 0
     /// first) with the epoch kept. Without validation samples the last epoch is kept.
     pub fn fit(
         &mut self,
@@ -431,9 +525,9 @@ impl ChipRuleTrainer {
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
         let mut order: Vec<usize> = (0..train.len()).collect();
         let mut adam = Adam::new(self.base.params.len());
-        let start = self.val_stat(0, None, val)?;
+        let start = self.val_stat(0, None, val, cfg)?;
         progress(&start);
-        let mut best = (0usize, start.val_error_px, self.base.params.clone());
+        let mut best = (0usize, start.val_score_px, self.base.params.clone());
         let mut stats = vec![start];
         for epoch in 1..=cfg.epochs {
             let lr = cfg.lr_schedule.lr_at(cfg.lr, epoch, cfg.epochs);
@@ -446,8 +540,8 @@ impl ChipRuleTrainer {
                     .par_iter()
                     .zip(&shifts)
                     .map(|(&i, &d)| match shifted(&train[i], input, d) {
-                        Some(s) => self.gradient(&hw, &s, cfg),
-                        None => self.gradient(&hw, &train[i], cfg),
+                        Some(s) => self.loss_and_gradient(&hw, &s, cfg),
+                        None => self.loss_and_gradient(&hw, &train[i], cfg),
                     })
                     .collect();
                 let mut grad = vec![0f32; self.base.params.len()];
@@ -465,14 +559,14 @@ impl ChipRuleTrainer {
             }
             let loss = loss_sum / batches.max(1) as f64;
             check_finite(epoch, loss, &self.base.params)?;
-            let stat = self.val_stat(epoch, Some(loss), val)?;
+            let stat = self.val_stat(epoch, Some(loss), val, cfg)?;
             progress(&stat);
-            let better = match (stat.val_error_px, best.1) {
+            let better = match (stat.val_score_px, best.1) {
                 (Some(v), Some(b)) => v < b,
                 _ => true,
             };
             if better {
-                best = (epoch, stat.val_error_px, self.base.params.clone());
+                best = (epoch, stat.val_score_px, self.base.params.clone());
             }
             stats.push(stat);
         }

@@ -326,6 +326,60 @@ fn train_cli_writes_weights_and_checks_them_on_the_chip() {
             "{j}"
         );
     }
+    // The chip-rule stage from the shipped weights, where it moves them (epoch 2 kept):
+    // without the sinabs term, explicitly 0 or left out, the weights are the bytes the
+    // code made before the term existed (FNV-1a of the `.npz`, pinned from the binary of
+    // commit 0abfb91 on this command and the shipped weights of that commit; rerun that
+    // binary to re-pin if the shipped DynapCNN weights change).
+    let stage = |extra: &[&str]| {
+        let mut args = vec![
+            "--model",
+            "models/ball-dynapcnn-trained.toml",
+            "--epochs",
+            "0",
+            "--frames",
+            "150",
+            "--chip-rule-epochs",
+            "2",
+            "--chip-rule-lr",
+            "3e-4",
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        let r = train(&args);
+        assert_eq!(r.code, 0, "{}", r.stderr);
+        let j: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
+        (fnv1a(&std::fs::read(&out).unwrap()), j)
+    };
+    let (h, j) = stage(&[]);
+    let st = &j["chip_rule_stage"];
+    assert_eq!(st["best_epoch"], 2, "{j}");
+    assert_eq!(st["sinabs_weight"], 0.0, "{j}");
+    assert_eq!(st["criterion"], "chip_rule_error", "{j}");
+    assert_eq!(j["config"]["chip_rule_sinabs_weight"], 0.0, "{j}");
+    assert_eq!(
+        h, 0x526a_e3de_fca8_7ec6,
+        "the chip-rule stage's bytes changed"
+    );
+    assert_eq!(stage(&["--chip-rule-sinabs-weight", "0"]).0, h);
+    // With the term: other weights, chosen on the larger of the two rules' errors.
+    let (hw, j) = stage(&["--chip-rule-sinabs-weight", "2"]);
+    assert_ne!(hw, h);
+    let st = &j["chip_rule_stage"];
+    assert_eq!(st["sinabs_weight"], 2.0, "{j}");
+    assert_eq!(st["criterion"], "max_of_chip_rule_and_sinabs_error", "{j}");
+    assert_eq!(j["config"]["chip_rule_sinabs_weight"], 2.0, "{j}");
+    let e = st["epochs"].as_array().unwrap();
+    let score = |k: &serde_json::Value| k["val_score_px"].as_f64().unwrap();
+    for k in e {
+        let (c, b) = (
+            k["val_error_px"].as_f64().unwrap(),
+            k["val_sinabs_error_px"].as_f64().unwrap(),
+        );
+        assert_eq!(score(k), c.max(b), "{k}");
+    }
+    let best = st["best_epoch"].as_u64().unwrap() as usize;
+    assert!(e.iter().all(|k| score(&e[best]) <= score(k)), "{j}");
     // A chip-rule stage elsewhere than on DynapCNN, or a bad rate: refused before training.
     for bad in [
         vec![
@@ -372,6 +426,14 @@ fn train_cli_writes_weights_and_checks_them_on_the_chip() {
         (vec!["--weight-max-penalty=nan"], "--weight-max-penalty"),
         (vec!["--synops-weight=nan"], "--synops-weight"),
         (vec!["--synops-weight=-1"], "--synops-weight"),
+        (
+            vec!["--chip-rule-sinabs-weight=nan"],
+            "--chip-rule-sinabs-weight",
+        ),
+        (
+            vec!["--chip-rule-sinabs-weight=-1"],
+            "--chip-rule-sinabs-weight",
+        ),
         (vec!["--shift-sigma-px=-1"], "--shift-sigma-px"),
         (vec!["--shift-sigma-px=nan"], "--shift-sigma-px"),
         (vec!["--lr-schedule", "linear"], "step:EVERY:FACTOR"),
@@ -389,6 +451,13 @@ fn train_cli_writes_weights_and_checks_them_on_the_chip() {
         assert_eq!(r.code, 2, "{bad:?}: {}", r.stderr);
         assert!(r.stderr.contains(says), "{bad:?}: {}", r.stderr);
     }
+}
+
+/// FNV-1a, 64 bits: a pinned fingerprint of a file's bytes.
+fn fnv1a(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| {
+        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
+    })
 }
 
 /// conv 2 3x3 s2 -> IF -> conv 2 3x3 -> IF -> avg pool 2 -> flatten -> linear 4 -> IF, with

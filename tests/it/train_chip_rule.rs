@@ -9,11 +9,15 @@ use neurochip::chip;
 use neurochip::engine::{Engine, Frame, Layout, RunOptions, Stimulus};
 use neurochip::experiment::training_samples;
 use neurochip::model::Network;
+use neurochip::model::{Neuron, Op, Padding, PoolKind, Shape};
 use neurochip::trace::synth::{self, SynthConfig};
 use neurochip::train::chip_rule::{softmax_loss, ChipLoss, ChipRuleTrainer};
 use neurochip::train::{Sample, TrainConfig, Trainer};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 
 use super::common::{root, tempdir};
+use super::nets::{conv, layer, linear, msif, network, pool};
 
 /// A short synthetic rally in `dir` (events, truth), the training rally's settings.
 fn rally(dir: &Path, seed: u64, ms: u64, flights: u32) -> (PathBuf, PathBuf) {
@@ -95,7 +99,7 @@ fn the_stage_lowers_its_loss_and_is_identical_for_any_thread_count() {
     let val: Vec<Sample> = all.iter().skip(3).step_by(6).cloned().collect();
     assert!(train.len() > 100, "{} samples", train.len());
     let chip = chip::load("speck2f").unwrap();
-    let run = |threads: usize, loss: ChipLoss| {
+    let run = |threads: usize, loss: ChipLoss, w: f32| {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .build()
@@ -107,35 +111,152 @@ fn the_stage_lowers_its_loss_and_is_identical_for_any_thread_count() {
                 epochs: 3,
                 batch: 16,
                 lr: 2e-4,
+                chip_rule_sinabs_weight: w,
                 ..TrainConfig::default()
             };
             let (stats, best) = t.fit(&train, &val, &cfg, |_| {}).unwrap();
             (t.params().to_vec(), stats, best)
         })
     };
-    for loss in [ChipLoss::Mse, ChipLoss::Softmax] {
-        let (p1, stats, best) = run(1, loss);
+    let mut softmax_params = Vec::new();
+    // The chip rule's loss alone (both losses), and jointly with the sinabs stage's.
+    for (loss, w) in [
+        (ChipLoss::Mse, 0.0),
+        (ChipLoss::Softmax, 0.0),
+        (ChipLoss::Softmax, 2.0),
+    ] {
+        let (p1, stats, best) = run(1, loss, w);
         assert_eq!(stats.len(), 4, "epoch 0 and three epochs");
         assert!(stats[0].loss.is_none());
         let l: Vec<f64> = stats[1..].iter().map(|s| s.loss.unwrap()).collect();
-        assert!(l[2] < l[0], "{loss:?}: loss did not fall: {l:?}");
-        // The kept epoch is the one with the lowest validation error, epoch 0 included.
-        let v: Vec<f64> = stats.iter().map(|s| s.val_error_px.unwrap()).collect();
+        assert!(l[2] < l[0], "{loss:?} {w}: loss did not fall: {l:?}");
+        // The score is the chip rule's error alone, or with the sinabs loss the larger of
+        // the two rules' errors; the kept epoch has the lowest, epoch 0 included.
+        for s in &stats {
+            let (c, b) = (s.val_error_px.unwrap(), s.val_sinabs_error_px.unwrap());
+            let want = if w > 0.0 { c.max(b) } else { c };
+            assert_eq!(s.val_score_px, Some(want), "{loss:?} {w}: {s:?}");
+        }
+        let v: Vec<f64> = stats.iter().map(|s| s.val_score_px.unwrap()).collect();
         let min = v.iter().cloned().fold(f64::INFINITY, f64::min);
-        assert_eq!(v[best], min, "{loss:?}: kept epoch {best} of {v:?}");
-        // The kept parameters are that epoch's: their chip-rule error is its figure.
+        assert_eq!(v[best], min, "{loss:?} {w}: kept epoch {best} of {v:?}");
+        // The kept parameters are that epoch's: their errors are its figures.
         let mut tr = Trainer::new(&net).unwrap();
         tr.params_mut().copy_from_slice(&p1);
         let mut kept = net.clone();
         tr.store(&mut kept);
         let t = ChipRuleTrainer::new(&kept, &chip, 8).unwrap();
-        assert_eq!(t.chip_error(&t.hw().unwrap(), &val).0, min);
-        let (p3, _, _) = run(3, loss);
+        let hw = t.hw().unwrap();
+        let (c, b) = (
+            t.chip_error(&hw, &val).0,
+            t.sinabs_error(&hw, &val).unwrap().0,
+        );
+        assert_eq!(c, stats[best].val_error_px.unwrap());
+        assert_eq!(b, stats[best].val_sinabs_error_px.unwrap());
+        let (p3, _, _) = run(3, loss, w);
         assert!(
             p1.iter().zip(&p3).all(|(a, b)| a.to_bits() == b.to_bits()),
-            "{loss:?}: weights differ between 1 and 3 threads"
+            "{loss:?} {w}: weights differ between 1 and 3 threads"
         );
+        if loss == ChipLoss::Softmax {
+            softmax_params.push(p1);
+        }
     }
+    // The sinabs term moves the weights.
+    assert_ne!(softmax_params[0], softmax_params[1]);
+}
+
+/// conv 2 3x3 s2 -> IF -> conv 2 3x3 -> IF -> avg pool 2 -> flatten -> linear 4 -> IF, with
+/// positive weights: on inputs of 50 to 200 events every pre-activation stays above zero,
+/// where the sinabs stage's surrogate (1 / threshold) is the floor's mean slope, and the
+/// counts run to tens of thousands and more, so that each floor's rounding is small and
+/// central differences over steps of many spikes check its gradient (the synops test's
+/// network in train.rs, with the inputs and the first threshold 100 times larger so that
+/// the chip can quantise it, a threshold of 1e-4 quantising to 0; and the output's
+/// threshold 1, not 100: the MSE loss, unlike the synops term, sees the output's floor).
+fn positive_net() -> Network {
+    let layers = vec![
+        layer("a", conv(2, 3, 2, Padding::Explicit([1, 1])), msif(1e-2)),
+        layer("b", conv(2, 3, 1, Padding::Explicit([1, 1])), msif(1.0)),
+        layer(
+            "p",
+            pool(PoolKind::Avg, 2, Padding::Explicit([0, 0])),
+            Neuron::None,
+        ),
+        layer("f", Op::Flatten, Neuron::None),
+        layer("l", linear(4), msif(1.0)),
+    ];
+    network("pos", Shape::new(1, 9, 9), layers, 4, |_, r| {
+        r.random_range(0.1..0.5)
+    })
+}
+
+/// The joint loss of the chip-rule stage (`chip_rule_sinabs_weight` W): the chip rule's
+/// loss and gradient plus W times the sinabs stage's, term by term; and the part W adds
+/// against central differences. The chip rule's own part has no derivative to compare
+/// with: its forward pass is integer (quantised weights, spike counts), piecewise constant
+/// in the weights, and the stage's gradient for it is the straight-through surrogate (its
+/// forward pass is checked against the engine above, its descent by the fit test).
+#[test]
+fn the_joint_loss_adds_w_times_the_sinabs_stages_and_matches_central_differences() {
+    let net = positive_net();
+    let chip = chip::load("speck2f").unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let s = Sample {
+        input: (0..81).map(|_| rng.random_range(50.0..200.0)).collect(),
+        target: [0.5, 1.5],
+    };
+    let w = 0.25f32;
+    let off = TrainConfig::default();
+    let on = TrainConfig {
+        chip_rule_sinabs_weight: w,
+        ..TrainConfig::default()
+    };
+    let joint = |net: &Network, cfg: &TrainConfig| {
+        let mut t = ChipRuleTrainer::new(net, &chip, 2).unwrap();
+        t.set_loss(ChipLoss::Softmax);
+        let hw = t.hw().unwrap();
+        t.loss_and_gradient(&hw, &s, cfg)
+    };
+    let (l0, g0) = joint(&net, &off);
+    let (lw, gw) = joint(&net, &on);
+    let (ls, gs) = Trainer::new(&net).unwrap().gradient(&s, &off);
+    assert!(l0 > 0.0 && ls > 0.0, "{l0} {ls}");
+    assert!(g0.iter().any(|&v| v != 0.0) && gs.iter().any(|&v| v != 0.0));
+    assert_eq!(lw, l0 + w as f64 * ls);
+    for i in 0..gw.len() {
+        assert_eq!(gw[i].to_bits(), (g0[i] + w * gs[i]).to_bits(), "param {i}");
+    }
+    // The joint loss minus the chip rule's alone, at perturbed weights: the chip rule's
+    // part is the same integer forward pass in both, so the difference is W times the
+    // sinabs stage's loss there.
+    let added = |i: usize, v: f32| {
+        let mut t = Trainer::new(&net).unwrap();
+        t.params_mut()[i] = v;
+        let mut n = net.clone();
+        t.store(&mut n);
+        joint(&n, &on).0 - joint(&n, &off).0
+    };
+    let g: Vec<f32> = gw.iter().zip(&g0).map(|(a, b)| a - b).collect();
+    let scale = g.iter().fold(0f32, |m, v| m.max(v.abs()));
+    let p0 = Trainer::new(&net).unwrap().params().to_vec();
+    // Each activation is linear in one weight while every pre-activation stays positive, so
+    // the step can be large: it stays inside the weights' range (0.1..0.5).
+    let eps = 0.05f32;
+    let mut nonzero = 0;
+    for (i, &gi) in g.iter().enumerate() {
+        let fd = ((added(i, p0[i] + eps) - added(i, p0[i] - eps)) / (2.0 * eps as f64)) as f32;
+        assert!(
+            (fd - gi).abs() <= 0.02 * fd.abs() + 1e-4 * scale,
+            "param {i}: joint gradient's sinabs part {gi} vs central difference {fd}"
+        );
+        nonzero += (fd != 0.0) as usize;
+    }
+    assert!(
+        nonzero > g.len() / 2,
+        "{nonzero} of {} move the loss",
+        g.len()
+    );
 }
 
 #[test]
