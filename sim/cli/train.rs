@@ -49,7 +49,7 @@ pub struct TrainArgs {
     /// Most frames to take from each recording.
     #[arg(long, default_value_t = 20_000, value_parser = super::at_least_one)]
     pub frames: usize,
-    /// Passes over the training set (default: 20 for DynapCNN, 4 for Akida, 3 for Loihi;
+    /// Passes over the training set (default: 20 for DynapCNN, 4 for Akida, 9 for Loihi;
     /// Akida and Loihi keep the epoch with the lowest validation error). DynapCNN: 0 skips
     /// the sinabs-rule stage (the model's weights go straight to the chip-rule stage).
     #[arg(long)]
@@ -91,9 +91,11 @@ pub struct TrainArgs {
     /// How the learning rate changes over the epochs: `constant`, `cosine` (half a cosine
     /// from `--lr` at the first epoch towards 0 after the last) or `step:EVERY:FACTOR`
     /// (`--lr` times FACTOR every EVERY epochs). Adam's moments carry on across epochs.
-    /// DynapCNN: it applies to both stages.
-    #[arg(long, default_value = "constant", value_parser = LrSchedule::parse)]
-    pub lr_schedule: LrSchedule,
+    /// DynapCNN: it applies to both stages. Default: `step:3:0.5` on Loihi (with its 9
+    /// epochs: 2e-3, 1e-3, 5e-4, the recipe of the shipped Loihi 2 weights, chosen on the
+    /// validation rally), `constant` elsewhere.
+    #[arg(long, value_parser = LrSchedule::parse)]
+    pub lr_schedule: Option<LrSchedule>,
     /// Shuffling (and shift) seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -311,14 +313,38 @@ enum Flavour {
     Loihi,
 }
 
-/// A chip family's trainer, default model, epochs and frame stride (`--every`).
-fn flavour(chip: &neurochip::chip::ChipSpec) -> (Flavour, &'static str, usize, usize) {
+/// A chip family's trainer, default model, epochs, frame stride (`--every`) and learning
+/// rate schedule.
+fn flavour(chip: &neurochip::chip::ChipSpec) -> (Flavour, &'static str, usize, usize, LrSchedule) {
     match chip.family {
-        Family::Dynapcnn(_) => (Flavour::Sinabs, "models/ball-dynapcnn.toml", 20, 1),
-        Family::Akida(_) => (Flavour::Akida, "models/ball-akida.toml", 4, 1),
-        // 20 steps of BPTT per frame: a quarter of the frames, three passes, keep the
-        // default run near ten minutes on two cores.
-        Family::Loihi(_) => (Flavour::Loihi, "models/ball-loihi2.toml", 3, 4),
+        Family::Dynapcnn(_) => (
+            Flavour::Sinabs,
+            "models/ball-dynapcnn.toml",
+            20,
+            1,
+            LrSchedule::Constant,
+        ),
+        Family::Akida(_) => (
+            Flavour::Akida,
+            "models/ball-akida.toml",
+            4,
+            1,
+            LrSchedule::Constant,
+        ),
+        // 20 steps of BPTT per frame: a quarter of the frames. Nine passes, the rate halved
+        // every three (2e-3, 1e-3, 5e-4): on the validation rally 1.74 px (engine 1.68)
+        // against 1.81 (1.73) for the three chained runs of 3 epochs that made the weights
+        // shipped before, and 1.87 for a cosine over 9 epochs; about 6 min of CPU.
+        Family::Loihi(_) => (
+            Flavour::Loihi,
+            "models/ball-loihi2.toml",
+            9,
+            4,
+            LrSchedule::Step {
+                every: 3,
+                factor: 0.5,
+            },
+        ),
     }
 }
 
@@ -384,7 +410,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
             );
         }
     }
-    let (flav, default_model, default_epochs, default_every) = flavour(&chip);
+    let (flav, default_model, default_epochs, default_every, default_schedule) = flavour(&chip);
     let every = a.every.unwrap_or(default_every);
     let model_out = (flav != Flavour::Sinabs).then(|| {
         a.model_out
@@ -481,7 +507,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
         epochs: a.epochs.unwrap_or(default_epochs),
         batch: a.batch,
         lr: a.lr,
-        lr_schedule: a.lr_schedule,
+        lr_schedule: a.lr_schedule.unwrap_or(default_schedule),
         seed: a.seed,
         shift_px: a.shift_px,
         shift_sigma_px: a.shift_sigma_px,
@@ -835,10 +861,14 @@ fn write_model(
     } else {
         format!("shifts up to {} px", cfg.shift_px)
     };
+    // Loihi's default schedule is not the constant one: its header always names the
+    // schedule, so that the command reproduces the file whatever the default.
+    if cfg.lr_schedule != LrSchedule::Constant || flav == Flavour::Loihi {
+        command += &format!(" --lr-schedule {}", cfg.lr_schedule);
+    }
     let schedule = if cfg.lr_schedule == LrSchedule::Constant {
         String::new()
     } else {
-        command += &format!(" --lr-schedule {}", cfg.lr_schedule);
         format!(" ({} schedule)", cfg.lr_schedule)
     };
     let header = format!(

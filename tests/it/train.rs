@@ -328,8 +328,8 @@ fn train_cli_writes_weights_and_checks_them_on_the_chip() {
     }
     // The chip-rule stage from the shipped weights, where it moves them (epoch 2 kept):
     // without the sinabs term, explicitly 0 or left out, the weights are the bytes the
-    // code made before the term existed (FNV-1a of the `.npz`, pinned from the binary of
-    // commit 0abfb91 on this command and the shipped weights of that commit; rerun that
+    // code made before the term existed (FNV-1a of the `.npz`, pinned with main's binary
+    // at 02a4c63, before the term, on this command and the shipped weights; rerun that
     // binary to re-pin if the shipped DynapCNN weights change).
     let stage = |extra: &[&str]| {
         let mut args = vec![

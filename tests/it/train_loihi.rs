@@ -266,6 +266,16 @@ fn train_cli_for_loihi_writes_a_model_the_engine_runs() {
     assert_eq!(j["model_file"], model.to_str().unwrap());
     let net = neurochip::model::load(&model).unwrap();
     assert_eq!(net.layers.len(), ball_loihi2().layers.len());
+    // Loihi's default schedule halves the rate every 3 epochs, and the header's command
+    // names the schedule, the default too, so that it makes the file again.
+    let sched = &j["config"]["lr_schedule"];
+    assert_eq!(
+        (&sched["kind"], &sched["every"], &sched["factor"]),
+        (&"step".into(), &3.into(), &0.5.into()),
+        "{j}"
+    );
+    let header = std::fs::read_to_string(&model).unwrap();
+    assert!(header.contains("--lr-schedule step:3:0.5"), "{header}");
     // Byte for byte for any thread count.
     let first = std::fs::read(&out).unwrap();
     let first_model = std::fs::read_to_string(&model).unwrap();
@@ -278,6 +288,11 @@ fn train_cli_for_loihi_writes_a_model_the_engine_runs() {
         "weights differ with 1 thread"
     );
     assert_eq!(std::fs::read_to_string(&model).unwrap(), first_model);
+    // The constant rate, asked for, is named in the header (it is not Loihi's default).
+    let r = with(&["--epochs", "1", "--lr-schedule", "constant", "-o", o]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let header = std::fs::read_to_string(&model).unwrap();
+    assert!(header.contains("--lr-schedule constant"), "{header}");
     // A diverging run stops at the epoch it diverged in.
     let r = with(&["--epochs", "3", "--lr", "1e38", "-o", o]);
     assert_eq!(r.code, 2, "{}{}", r.stdout, r.stderr);
