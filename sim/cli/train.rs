@@ -49,7 +49,7 @@ pub struct TrainArgs {
     /// Most frames to take from each recording.
     #[arg(long, default_value_t = 20_000, value_parser = super::at_least_one)]
     pub frames: usize,
-    /// Passes over the training set (default: 20 for DynapCNN, 4 for Akida, 3 for Loihi;
+    /// Passes over the training set (default: 20 for DynapCNN, 4 for Akida, 9 for Loihi;
     /// Akida and Loihi keep the epoch with the lowest validation error). DynapCNN: 0 skips
     /// the sinabs-rule stage (the model's weights go straight to the chip-rule stage).
     #[arg(long)]
@@ -72,6 +72,12 @@ pub struct TrainArgs {
     /// bumps) or `softmax` (cross-entropy of each population's softmax over its rates).
     #[arg(long, default_value = "softmax", value_parser = ["mse", "softmax"])]
     pub chip_rule_loss: String,
+    /// DynapCNN: weight W of the sinabs rule's loss in the chip-rule stage: the stage's loss
+    /// is the chip rule's plus W times the sinabs stage's on the same batch, and above 0 the
+    /// kept epoch is the one whose larger validation error of the two rules is the lowest
+    /// (`train::chip_rule`). 0 (the default): the chip rule's loss and error alone.
+    #[arg(long, default_value_t = 0.0)]
+    pub chip_rule_sinabs_weight: f32,
     /// Train on every K-th training frame (consecutive 1 ms frames are nearly alike).
     /// Default: 1, on Loihi 4 (its training runs every frame for 20 steps).
     #[arg(long, value_parser = super::at_least_one)]
@@ -85,9 +91,11 @@ pub struct TrainArgs {
     /// How the learning rate changes over the epochs: `constant`, `cosine` (half a cosine
     /// from `--lr` at the first epoch towards 0 after the last) or `step:EVERY:FACTOR`
     /// (`--lr` times FACTOR every EVERY epochs). Adam's moments carry on across epochs.
-    /// DynapCNN: it applies to both stages.
-    #[arg(long, default_value = "constant", value_parser = LrSchedule::parse)]
-    pub lr_schedule: LrSchedule,
+    /// DynapCNN: it applies to both stages. Default: `step:3:0.5` on Loihi (with its 9
+    /// epochs: 2e-3, 1e-3, 5e-4, the recipe of the shipped Loihi 2 weights, chosen on the
+    /// validation rally), `constant` elsewhere.
+    #[arg(long, value_parser = LrSchedule::parse)]
+    pub lr_schedule: Option<LrSchedule>,
     /// Shuffling (and shift) seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -148,6 +156,11 @@ struct ChipRuleStage {
     steps: usize,
     /// Adam learning rate.
     lr: f32,
+    /// Weight of the sinabs rule's loss in the stage's loss (`--chip-rule-sinabs-weight`).
+    sinabs_weight: f32,
+    /// What the kept epoch was chosen on: `chip_rule_error` (weight 0) or
+    /// `max_of_chip_rule_and_sinabs_error`.
+    criterion: &'static str,
     /// Epoch 0 (the sinabs-trained start) first, then each trained epoch.
     epochs: Vec<ChipEpochStat>,
     /// The epoch whose weights were kept (0: the stage did not improve on its start).
@@ -300,14 +313,38 @@ enum Flavour {
     Loihi,
 }
 
-/// A chip family's trainer, default model, epochs and frame stride (`--every`).
-fn flavour(chip: &neurochip::chip::ChipSpec) -> (Flavour, &'static str, usize, usize) {
+/// A chip family's trainer, default model, epochs, frame stride (`--every`) and learning
+/// rate schedule.
+fn flavour(chip: &neurochip::chip::ChipSpec) -> (Flavour, &'static str, usize, usize, LrSchedule) {
     match chip.family {
-        Family::Dynapcnn(_) => (Flavour::Sinabs, "models/ball-dynapcnn.toml", 20, 1),
-        Family::Akida(_) => (Flavour::Akida, "models/ball-akida.toml", 4, 1),
-        // 20 steps of BPTT per frame: a quarter of the frames, three passes, keep the
-        // default run near ten minutes on two cores.
-        Family::Loihi(_) => (Flavour::Loihi, "models/ball-loihi2.toml", 3, 4),
+        Family::Dynapcnn(_) => (
+            Flavour::Sinabs,
+            "models/ball-dynapcnn.toml",
+            20,
+            1,
+            LrSchedule::Constant,
+        ),
+        Family::Akida(_) => (
+            Flavour::Akida,
+            "models/ball-akida.toml",
+            4,
+            1,
+            LrSchedule::Constant,
+        ),
+        // 20 steps of BPTT per frame: a quarter of the frames. Nine passes, the rate halved
+        // every three (2e-3, 1e-3, 5e-4): on the validation rally 1.74 px (engine 1.68)
+        // against 1.81 (1.73) for the three chained runs of 3 epochs that made the weights
+        // shipped before, and 1.87 for a cosine over 9 epochs; about 6 min of CPU.
+        Family::Loihi(_) => (
+            Flavour::Loihi,
+            "models/ball-loihi2.toml",
+            9,
+            4,
+            LrSchedule::Step {
+                every: 3,
+                factor: 0.5,
+            },
+        ),
     }
 }
 
@@ -356,6 +393,10 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
         "--synops-weight must be a number >= 0"
     );
     anyhow::ensure!(
+        a.chip_rule_sinabs_weight.is_finite() && a.chip_rule_sinabs_weight >= 0.0,
+        "--chip-rule-sinabs-weight must be a number >= 0"
+    );
+    anyhow::ensure!(
         a.shift_sigma_px.is_finite() && a.shift_sigma_px >= 0.0,
         "--shift-sigma-px must be a number >= 0"
     );
@@ -369,7 +410,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
             );
         }
     }
-    let (flav, default_model, default_epochs, default_every) = flavour(&chip);
+    let (flav, default_model, default_epochs, default_every, default_schedule) = flavour(&chip);
     let every = a.every.unwrap_or(default_every);
     let model_out = (flav != Flavour::Sinabs).then(|| {
         a.model_out
@@ -466,12 +507,13 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
         epochs: a.epochs.unwrap_or(default_epochs),
         batch: a.batch,
         lr: a.lr,
-        lr_schedule: a.lr_schedule,
+        lr_schedule: a.lr_schedule.unwrap_or(default_schedule),
         seed: a.seed,
         shift_px: a.shift_px,
         shift_sigma_px: a.shift_sigma_px,
         weight_max_penalty: a.weight_max_penalty,
         synops_weight: a.synops_weight,
+        chip_rule_sinabs_weight: a.chip_rule_sinabs_weight,
         ..TrainConfig::default()
     };
     if !a.json {
@@ -561,10 +603,14 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
                         .loss
                         .map(|l| format!("{l:9.5}"))
                         .unwrap_or_else(|| "        -".into());
+                    let sv = e
+                        .val_sinabs_error_px
+                        .map(|v| format!("{v:.2} px"))
+                        .unwrap_or_else(|| "-".into());
                     pb.suspend(|| {
                         println!(
-                            "  chip-rule epoch {:3}  loss {loss}  validation error {v} (chip rule, {chip_steps} steps, {} silent)",
-                            e.epoch, e.val_silent_frames
+                            "  chip-rule epoch {:3}  loss {loss}  validation error {v} (chip rule, {chip_steps} steps, {} silent), {sv} (sinabs rule, {} silent)",
+                            e.epoch, e.val_silent_frames, e.val_sinabs_silent_frames
                         )
                     });
                 }
@@ -574,6 +620,12 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
             chip_stage = Some(ChipRuleStage {
                 steps: chip_steps,
                 lr: ccfg.lr,
+                sinabs_weight: ccfg.chip_rule_sinabs_weight,
+                criterion: if ccfg.chip_rule_sinabs_weight > 0.0 {
+                    "max_of_chip_rule_and_sinabs_error"
+                } else {
+                    "chip_rule_error"
+                },
                 epochs: stats,
                 best_epoch: best,
             });
@@ -809,10 +861,14 @@ fn write_model(
     } else {
         format!("shifts up to {} px", cfg.shift_px)
     };
+    // Loihi's default schedule is not the constant one: its header always names the
+    // schedule, so that the command reproduces the file whatever the default.
+    if cfg.lr_schedule != LrSchedule::Constant || flav == Flavour::Loihi {
+        command += &format!(" --lr-schedule {}", cfg.lr_schedule);
+    }
     let schedule = if cfg.lr_schedule == LrSchedule::Constant {
         String::new()
     } else {
-        command += &format!(" --lr-schedule {}", cfg.lr_schedule);
         format!(" ({} schedule)", cfg.lr_schedule)
     };
     let header = format!(
@@ -881,11 +937,19 @@ fn print_summary(
         );
         if let Some(c) = &r.chip_rule_stage {
             println!(
-                "chip-rule stage: epoch {} of {} kept ({} steps, Adam {})",
+                "chip-rule stage: epoch {} of {} kept ({} steps, Adam {}, {})",
                 c.best_epoch,
                 c.epochs.len().saturating_sub(1),
                 c.steps,
-                c.lr
+                c.lr,
+                if c.sinabs_weight > 0.0 {
+                    format!(
+                        "loss + {} x the sinabs rule's, kept on the larger of the two rules' errors",
+                        c.sinabs_weight
+                    )
+                } else {
+                    "kept on the chip rule's error".to_string()
+                }
             );
         }
     } else if flav == Flavour::Loihi {
