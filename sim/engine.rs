@@ -411,10 +411,10 @@ pub struct Engine {
 pub(crate) struct ChipRule {
     /// Slow-clock period, ps (0: no leak anywhere).
     pub tick: Ps,
-    /// Per hardware layer: its bias for every neuron (channel-last, plus [`LANES`] slack)
-    /// when the layer leaks; empty otherwise.
+    /// Per hardware layer: its bias for every neuron (channel-last, plus [`ROW_SLACK`]
+    /// slack) when the layer leaks; empty otherwise.
     ///
-    /// [`LANES`]: crate::neuron::dynapcnn::LANES
+    /// [`ROW_SLACK`]: crate::neuron::dynapcnn::ROW_SLACK
     pub leak_w: Vec<Vec<i16>>,
     /// Drop input events that arrive while the core is busy.
     pub balancer: bool,
@@ -467,7 +467,7 @@ impl ChipRule {
             }
             let f = l.out_shape.c;
             let n = l.neurons();
-            let mut w = Vec::with_capacity(n + crate::neuron::dynapcnn::LANES);
+            let mut w = Vec::with_capacity(n + crate::neuron::dynapcnn::ROW_SLACK);
             for q in 0..n {
                 let b = l.bias[q % f];
                 w.push(i16::try_from(b).map_err(|_| {
@@ -477,7 +477,7 @@ impl ChipRule {
                     ))
                 })?);
             }
-            w.extend([0; crate::neuron::dynapcnn::LANES]);
+            w.extend([0; crate::neuron::dynapcnn::ROW_SLACK]);
             leak_w.push(w);
         }
         let leaks = leak_w.iter().any(|w| !w.is_empty());
@@ -1192,6 +1192,74 @@ mod tests {
             g.neurons_per_core = if c.len() > 1 { 400 } else { usize::MAX };
         }
         Engine::new(&chip, &net, &layout, opts).unwrap()
+    }
+
+    /// The DynapCNN chip rule's batch paths agree: AVX2 and portable rows, and the two-pass
+    /// batch (arithmetic, then timing) against the event-by-event loop, give the same report
+    /// to the picosecond and the same states and spikes in every layer; on the trained
+    /// network's mapped layout and on a layout with a layer split over two cores, with
+    /// multi-count input, output decimation and leak ticks, over frames that make every
+    /// layer spike.
+    #[test]
+    fn dynapcnn_batch_paths_equal_each_other() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let chip = crate::chip::load_path(&root.join("chips/speck2f.toml")).unwrap();
+        let net = crate::model::load(&root.join("models/ball-dynapcnn-trained.toml")).unwrap();
+        let p = crate::map::map(&chip, &net, &crate::map::MapOptions::default());
+        assert!(p.ok, "{:?}", p.violations);
+        let mapped = crate::experiment::layout_of(&chip, &net, &p).unwrap();
+        let leaky = RunOptions {
+            leak: Leak::All,
+            slow_clock_hz: Some(2e4),
+            decimate: Some(1),
+            steps: 2,
+            ..RunOptions::default()
+        };
+        let engines = [
+            Engine::new(&chip, &net, &mapped, &RunOptions::default()).unwrap(),
+            Engine::new(&chip, &net, &mapped, &leaky).unwrap(),
+            speck_ball(&[&[0], &[1, 2], &[3], &[4]], &RunOptions::default()),
+        ];
+        let mut spiked = vec![0u64; engines[0].prog.len()];
+        for eng in &engines {
+            for (k, (cy, cx, r)) in [
+                (30.0f64, 34.0f64, 4.0f64),
+                (12.0, 50.0, 9.0),
+                (40.0, 10.0, 14.0),
+            ]
+            .into_iter()
+            .enumerate()
+            {
+                let (h, w) = (eng.hw.input.h, eng.hw.input.w);
+                let data = (0..h * w)
+                    .map(|i| {
+                        let (y, x) = ((i / w) as f64, (i % w) as f64);
+                        let on = (y - cy).hypot(x - cx) <= r || (i * 7919) % 89 == 0;
+                        u32::from(on) * (1 + (i as u32 + k as u32) % 3)
+                    })
+                    .collect();
+                let frame = Frame::new(eng.hw.input, data).unwrap();
+                let mut runs = Vec::new();
+                for (portable, per_event) in
+                    [(true, true), (true, false), (false, true), (false, false)]
+                {
+                    sim::force_portable(portable);
+                    sim::force_per_event(per_event);
+                    runs.push(format!("{:?}", eng.simulate(&frame, true).unwrap()));
+                }
+                sim::force_portable(false);
+                sim::force_per_event(false);
+                for r in &runs[1..] {
+                    assert_eq!(&runs[0], r);
+                }
+                let res = eng.simulate(&frame, false).unwrap();
+                for (s, l) in spiked.iter_mut().zip(&res.stats.layers) {
+                    *s += l.counts.spikes;
+                }
+            }
+        }
+        // Not vacuous: every layer spiked in some frame.
+        assert!(spiked.iter().all(|&s| s > 0), "{spiked:?}");
     }
 
     /// Coalesced chip-rule output (one queued batch per served batch and destination) gives

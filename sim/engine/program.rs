@@ -6,7 +6,7 @@
 
 use super::{EngineError, GroupLayout};
 use crate::model::{Shape, TileBox, Tiling};
-use crate::neuron::dynapcnn::{Rule16, LANES};
+use crate::neuron::dynapcnn::{Rule16, ROW_SLACK};
 use crate::neuron::{Arith, HwLayer, HwNeuron, Synapses};
 
 /// The neurons one core holds: a contiguous range of C-order indices `f * P + p`, or a
@@ -849,7 +849,7 @@ fn span_residues(kw: usize, sw: usize) -> Vec<(usize, usize)> {
         .collect()
 }
 
-/// `w` as 16-bit words, plus [`LANES`] zeros of slack for [`Rule16::row`]'s last block.
+/// `w` as 16-bit words, plus [`ROW_SLACK`] zeros of slack for a row kernel's last block.
 /// DynapCNN weights are 8-bit after quantisation, so a wider one is a bug upstream, reported
 /// rather than wrapped.
 ///
@@ -865,9 +865,9 @@ fn narrow(hw: &HwLayer, w: &[i32]) -> Result<Vec<i16>, EngineError> {
             hw.name
         )));
     }
-    let mut out = Vec::with_capacity(w.len() + LANES);
+    let mut out = Vec::with_capacity(w.len() + ROW_SLACK);
     out.extend(w.iter().map(|&x| x as i16));
-    out.extend([0; LANES]);
+    out.extend([0; ROW_SLACK]);
     Ok(out)
 }
 

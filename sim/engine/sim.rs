@@ -19,7 +19,7 @@ use super::queue::{Phase, Ps, Queue};
 use super::{Engine, FrameResult, Mode, Stimulus};
 use crate::chip::{ConvSynapses, Family};
 use crate::io::{LayerTrace, StepTrace};
-use crate::neuron::dynapcnn::LANES;
+use crate::neuron::dynapcnn::ROW_SLACK;
 use crate::neuron::{Arith, HwLayer, HwNeuron};
 use crate::report::{CoreStat, FrameStats, LayerStat, LinkStat, SynapseKind};
 use accumulate::Tally;
@@ -68,6 +68,9 @@ pub(super) fn force_portable(on: bool) -> bool {
     #[cfg(not(target_arch = "x86_64"))]
     false
 }
+
+#[cfg(test)]
+pub(super) use chip::force_per_event;
 
 /// An event value: spike count (DynapCNN), 1 (Loihi), activation or potential (Akida).
 type Msg = (u32, i32);
@@ -145,8 +148,8 @@ impl LayerState {
         zeroed(&mut self.acc, on(!chip));
         zeroed(&mut self.acc_next, on(eng.mode == Mode::Stepped));
         zeroed(&mut self.v, on(arith != Arith::Akida && !chip));
-        // Slack for the last block of a row (see `Rule16::row`).
-        zeroed(&mut self.v16, if chip { n + LANES } else { 0 });
+        // Slack for the last block of a row (see `ROW_SLACK`).
+        zeroed(&mut self.v16, if chip { n + ROW_SLACK } else { 0 });
         zeroed(&mut self.u, on(arith == Arith::Loihi));
         // Akida's potentials are kept where a trace reads them or a pool reads them more
         // than once; elsewhere the update pass reads the accumulator directly. Its output
@@ -301,6 +304,19 @@ impl Carry {
     }
 }
 
+/// [`Sim::mark_busy`] on one core's recorded periods `v`: `[begin, end)` appended, or
+/// joined to the last period where it touches it.
+#[inline]
+fn mark_period(v: &mut Vec<(Ps, Ps)>, begin: Ps, end: Ps) {
+    if end <= begin {
+        return;
+    }
+    match v.last_mut() {
+        Some(last) if begin <= last.1 && begin >= last.0 => last.1 = last.1.max(end),
+        _ => v.push((begin, end)),
+    }
+}
+
 /// The non-zero elements of a frame as `(index, value)` events, values as `arith` reads them.
 fn input_events(arith: Arith, input_max: u32, data: &[u32]) -> Vec<Msg> {
     let value = |v: u32| match arith {
@@ -449,15 +465,8 @@ impl<'a> Sim<'a> {
     /// recorded, joined to the last one where they touch (work queued back to back).
     #[inline]
     fn mark_busy(&mut self, core: usize, begin: Ps, end: Ps) {
-        let Some(v) = self.busy.get_mut(core) else {
-            return;
-        };
-        if end <= begin {
-            return;
-        }
-        match v.last_mut() {
-            Some(last) if begin <= last.1 && begin >= last.0 => last.1 = last.1.max(end),
-            _ => v.push((begin, end)),
+        if let Some(v) = self.busy.get_mut(core) {
+            mark_period(v, begin, end);
         }
     }
 

@@ -200,6 +200,11 @@ pub fn event(v: &mut i32, w: i32, p: &IfParams) -> bool {
 /// Neurons per block of [`Rule16::row`]: one SSE vector of 16-bit words.
 pub const LANES: usize = 8;
 
+/// Words of slack past the end of a chip-rule state or weight table: the widest row kernel's
+/// block (16 words, one AVX2 vector, in the engine's chip rule) reads up to that far past
+/// a row's last neuron, masked off. At least [`LANES`].
+pub const ROW_SLACK: usize = 16;
+
 /// `LIVE[j]`: all ones in the first `j` lanes. A table rather than `k < j` per lane, which the
 /// compiler widens to 64-bit compares that SSE2 lacks.
 const LIVE: [[i16; LANES]; LANES + 1] = {
@@ -247,6 +252,19 @@ impl Rule16 {
             sub: [sub; LANES],
             keep: [keep; LANES],
         }
+    }
+
+    /// The rule's constants, one lane each: `(threshold, fire mask, min_v, what a spike
+    /// subtracts, mask kept of the difference)`, as [`Self::row`] applies them (for kernels
+    /// of other widths).
+    pub fn lanes(&self) -> (i16, i16, i16, i16, i16) {
+        (
+            self.thr[0],
+            self.fire[0],
+            self.min_v[0],
+            self.sub[0],
+            self.keep[0],
+        )
     }
 
     /// One event reaching the first `len` neurons of `v`, with weights `w`; pushes the

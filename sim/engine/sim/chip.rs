@@ -3,11 +3,13 @@
 //! event by event (coalesced into one batch per destination where the layout allows). The
 //! slow-clock leak ticks live here too: only this mode has them.
 
-use super::{Ev, Msg, Sim};
+#[cfg(target_arch = "x86_64")]
+use super::Avx2;
+use super::{mark_period, Ev, LayerState, Msg, Portable, Sim};
 use crate::engine::core::Counts;
 use crate::engine::program::PLayer;
 use crate::engine::queue::{Phase, Ps};
-use crate::engine::Mode;
+use crate::engine::{Mode, Tm};
 use crate::neuron::dynapcnn::Rule16;
 
 /// A chip-rule slot's output for one destination, not yet queued (see [`Sim::emit`]).
@@ -17,15 +19,200 @@ pub(super) struct Pending {
     groups: Vec<(Ps, u32)>,
 }
 
+/// A chip-rule row kernel: [`Rule16::row`]'s update of `len` neurons of `v` by the weights
+/// `w`, the firing ones pushed to `spk` as `base + k` in order; `v` and `w` hold `len`
+/// rounded up to the kernel's block, at most
+/// [`ROW_SLACK`](crate::neuron::dynapcnn::ROW_SLACK) past `len`.
+trait ChipRow: Copy {
+    /// The layer's rule as this kernel applies it, worked out once per batch.
+    type Rule: Copy;
+    fn prepare(self, rule: &Rule16) -> Self::Rule;
+    fn row(
+        self,
+        r: &Self::Rule,
+        v: &mut [i16],
+        w: &[i16],
+        len: usize,
+        base: u32,
+        spk: &mut Vec<u32>,
+    );
+    /// [`Self::row`] for `len <= 16` (a convolution's row: its positions times its
+    /// channels), where a kernel can take the row as one block.
+    #[inline(always)]
+    fn short_row(
+        self,
+        r: &Self::Rule,
+        v: &mut [i16],
+        w: &[i16],
+        len: usize,
+        base: u32,
+        spk: &mut Vec<u32>,
+    ) {
+        self.row(r, v, w, len, base, spk);
+    }
+}
+
+/// The portable kernel: [`Rule16::row`], eight lanes per SSE2 vector.
+impl ChipRow for Portable {
+    type Rule = Rule16;
+    #[inline(always)]
+    fn prepare(self, rule: &Rule16) -> Rule16 {
+        *rule
+    }
+    #[inline(always)]
+    fn row(self, r: &Rule16, v: &mut [i16], w: &[i16], len: usize, base: u32, spk: &mut Vec<u32>) {
+        r.row(v, w, len, base, spk);
+    }
+}
+
+/// [`Rule16`]'s constants broadcast to AVX2 vectors of 16 lanes.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct Rule256 {
+    thr: std::arch::x86_64::__m256i,
+    fire: std::arch::x86_64::__m256i,
+    min_v: std::arch::x86_64::__m256i,
+    sub: std::arch::x86_64::__m256i,
+    keep: std::arch::x86_64::__m256i,
+}
+
+/// `LIVE16[j]`: all ones in the first `j` of 16 lanes (the last, partial block of a row).
+#[cfg(target_arch = "x86_64")]
+const LIVE16: [[i16; 16]; 17] = {
+    let mut t = [[0; 16]; 17];
+    let mut j = 0;
+    while j <= 16 {
+        let mut k = 0;
+        while k < j {
+            t[j][k] = -1;
+            k += 1;
+        }
+        j += 1;
+    }
+    t
+};
+
+/// AVX2: sixteen neurons per vector, the same lane arithmetic as [`Rule16::row`] (a
+/// saturating add, the threshold compare, the reset select, the `min_v` floor), and the
+/// firing lanes read off one byte mask. Rows are 4 to 12 neurons on the shipped
+/// convolutions and 64 or 128 on the linear layers: one vector or a few, where SSE2 takes
+/// two or twice as many.
+#[cfg(target_arch = "x86_64")]
+impl ChipRow for Avx2 {
+    type Rule = Rule256;
+    #[inline(always)]
+    fn prepare(self, rule: &Rule16) -> Rule256 {
+        let avx = self.0.avx;
+        let (thr, fire, min_v, sub, keep) = rule.lanes();
+        Rule256 {
+            thr: avx._mm256_set1_epi16(thr),
+            fire: avx._mm256_set1_epi16(fire),
+            min_v: avx._mm256_set1_epi16(min_v),
+            sub: avx._mm256_set1_epi16(sub),
+            keep: avx._mm256_set1_epi16(keep),
+        }
+    }
+
+    #[inline(always)]
+    fn row(self, r: &Rule256, v: &mut [i16], w: &[i16], len: usize, base: u32, spk: &mut Vec<u32>) {
+        let (full, tail) = (len / 16, len % 16);
+        let n = (full + (tail > 0) as usize) * 16;
+        let (v, w) = (&mut v[..n], &w[..n]);
+        let (vb, _) = pulp::as_arrays_mut::<16, i16>(v);
+        let (wb, _) = pulp::as_arrays::<16, i16>(w);
+        let mut o = base;
+        for (x, wi) in vb[..full].iter_mut().zip(&wb[..full]) {
+            let m = block256(self.0, r, x, wi, None);
+            if m != 0 {
+                lanes_of(m, o, spk);
+            }
+            o += 16;
+        }
+        if let (true, Some(x), Some(wi)) = (tail > 0, vb.last_mut(), wb.last()) {
+            let m = block256(self.0, r, x, wi, Some(pulp::cast(LIVE16[tail])));
+            if m != 0 {
+                lanes_of(m, o, spk);
+            }
+        }
+    }
+
+    /// One masked block, with one bounds check each for the states and the weights.
+    #[inline(always)]
+    fn short_row(
+        self,
+        r: &Rule256,
+        v: &mut [i16],
+        w: &[i16],
+        len: usize,
+        base: u32,
+        spk: &mut Vec<u32>,
+    ) {
+        let (Some(x), Some(wi)) = (v.first_chunk_mut::<16>(), w.first_chunk::<16>()) else {
+            // Short of slack (never, see `ROW_SLACK`): the general row checks and panics.
+            return self.row(r, v, w, len, base, spk);
+        };
+        let m = block256(self.0, r, x, wi, Some(pulp::cast(LIVE16[len.min(16)])));
+        if m != 0 {
+            lanes_of(m, base, spk);
+        }
+    }
+}
+
+/// One block of [`Avx2`]'s row: the rule on every lane, then `live` (when given) keeps the
+/// lanes past the row as they were; returns the firing lanes, two mask bits each. A function
+/// rather than a closure: it must inline into the target-feature context, or every
+/// intrinsic becomes a call.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn block256(
+    simd: pulp::x86::V3,
+    r: &Rule256,
+    x: &mut [i16; 16],
+    wi: &[i16; 16],
+    live: Option<std::arch::x86_64::__m256i>,
+) -> u32 {
+    use std::arch::x86_64::__m256i;
+    let a = simd.avx2;
+    let (x0, w0): (__m256i, __m256i) = (pulp::cast(*x), pulp::cast(*wi));
+    let s = a._mm256_adds_epi16(x0, w0);
+    // Fires where `s >= thr` (not `thr > s`), unless the threshold is out of reach.
+    let mut f = a._mm256_andnot_si256(a._mm256_cmpgt_epi16(r.thr, s), r.fire);
+    if let Some(on) = live {
+        f = a._mm256_and_si256(f, on);
+    }
+    let reset = a._mm256_and_si256(a._mm256_sub_epi16(s, r.sub), r.keep);
+    let mut y = a._mm256_max_epi16(a._mm256_blendv_epi8(s, reset, f), r.min_v);
+    if let Some(on) = live {
+        y = a._mm256_blendv_epi8(x0, y, on);
+    }
+    *x = pulp::cast(y);
+    a._mm256_movemask_epi8(f) as u32
+}
+
+/// Pushes `base + k` for each 16-bit lane `k` set in the byte mask `m` (two bits a lane),
+/// in lane order.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn lanes_of(m: u32, base: u32, spk: &mut Vec<u32>) {
+    let mut m = m & 0x5555_5555;
+    while m != 0 {
+        spk.push(base + (m.trailing_zeros() >> 1));
+        m &= m - 1;
+    }
+}
+
 /// One event of the chip rule at input position `idx`: every neuron of slot `s` it reaches
-/// integrates it, and the ones that fire go to `spk` as channel-last indices `pos * F + f`,
-/// in target order. Returns the synaptic operations.
-fn chip_integrate(
+/// integrates it (rows on kernel `k`), and the ones that fire go to `spk` as channel-last
+/// indices `pos * F + f`, in target order. Returns the synaptic operations.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn chip_integrate<K: ChipRow>(
+    k: K,
+    rule: &K::Rule,
     p: &PLayer,
     s: usize,
     v: &mut [i16],
     idx: usize,
-    rule: &Rule16,
     tg: &mut Vec<(u32, u32)>,
     spk: &mut Vec<u32>,
 ) -> usize {
@@ -40,7 +227,7 @@ fn chip_integrate(
         let len = n * f;
         for r in 0..rows {
             let q = (pos + r * dpos) * f;
-            rule.row(&mut v[q..], &ws[wb - r * dw..], len, q as u32, spk);
+            k.row(rule, &mut v[q..], &ws[wb - r * dw..], len, q as u32, spk);
         }
         return len * rows;
     }
@@ -49,10 +236,333 @@ fn chip_integrate(
         let (pos, wb) = (pos as usize, wb as usize);
         let (f0, f1) = p.frange(s, pos);
         let q = pos * f + f0;
-        rule.row(&mut v[q..], &p.wt16[wb + f0..], f1 - f0, q as u32, spk);
+        k.row(
+            rule,
+            &mut v[q..],
+            &p.wt16[wb + f0..],
+            f1 - f0,
+            q as u32,
+            spk,
+        );
         syn += f1 - f0;
     }
     syn
+}
+
+/// What a chip-rule batch's event loop reads besides the events: the timing constants, the
+/// slot's destinations and the chip's balancer and decimator settings.
+#[derive(Clone, Copy)]
+struct BatchRule {
+    tm: Tm,
+    fan: u64,
+    balancer: bool,
+    decimate: u32,
+}
+
+/// The buffers one chip-rule batch works in, borrowed apart from the rest of the run so
+/// that its event loop keeps them in registers.
+struct BatchIo<'b> {
+    st: &'b mut LayerState,
+    tg: &'b mut Vec<(u32, u32)>,
+    spk: &'b mut Vec<u32>,
+    /// Every event's output packets, in order.
+    out: &'b mut Vec<Msg>,
+    /// Per event with output (when it has destinations): when it leaves, and the end of
+    /// its packets in `out`.
+    sent: &'b mut Vec<(Ps, u32)>,
+    /// The core's recorded busy periods, when they are recorded.
+    busy: Option<&'b mut Vec<(Ps, Ps)>>,
+    /// The core's clock: where the batch starts, then where it ends.
+    clock: Ps,
+    /// Time the batch kept the core busy.
+    worked: Ps,
+    n: Counts,
+}
+
+/// The chip rule's event loop over one batch (see [`Sim::serve_chip`]) with rows on kernel
+/// `k`. The output is only collected (`io.out`, `io.sent`): nothing in the loop reads the
+/// mesh or the queue, so [`Sim::serve_chip`] routes and queues it afterwards, in the same
+/// order as when each event's output was sent as it was made.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn serve_events<K: ChipRow>(
+    k: K,
+    p: &PLayer,
+    s: usize,
+    rule: &Rule16,
+    c: BatchRule,
+    events: &[Msg],
+    groups: &[(Ps, u32)],
+    io: &mut BatchIo<'_>,
+) {
+    let rk = k.prepare(rule);
+    let BatchRule {
+        tm,
+        fan,
+        balancer,
+        decimate,
+    } = c;
+    let st = &mut *io.st;
+    let (tg, spk, out, sent) = (&mut *io.tg, &mut *io.spk, &mut *io.out, &mut *io.sent);
+    let mut n = Counts::default();
+    let mut clock = io.clock;
+    let mut from = 0;
+    for &(arrival, to) in groups {
+        clock = clock.max(arrival);
+        let begin = clock;
+        for &(idx, val) in &events[from..to as usize] {
+            for _ in 0..val.max(0) {
+                if balancer && clock > arrival {
+                    // The congestion balancer drops what arrives while the core works.
+                    n.dropped_events += 1;
+                    continue;
+                }
+                spk.clear();
+                let syn = chip_integrate(k, &rk, p, s, &mut st.v16, idx as usize, tg, spk);
+                let start = out.len();
+                for &q in spk.iter() {
+                    if let Some(x) = st.spikes.get_mut(q as usize) {
+                        *x += 1;
+                    }
+                    if decimate > 0 {
+                        st.decimator += 1;
+                        if st.decimator & ((1 << decimate) - 1) != 0 {
+                            n.decimated_spikes += 1;
+                            continue;
+                        }
+                    }
+                    for &t in p.post_of(q as usize) {
+                        if let Some(x) = st.out_sum.get_mut(t as usize) {
+                            *x += 1;
+                        }
+                        out.push((t, 1));
+                    }
+                }
+                let made = (out.len() - start) as u64;
+                clock += tm.msg_in
+                    + syn as u64 * tm.synop
+                    + spk.len() as u64 * tm.spike
+                    + made * fan * tm.msg_out;
+                n.synops += syn as u64;
+                n.spikes += spk.len() as u64;
+                n.messages_in += 1;
+                if made > 0 && fan > 0 {
+                    sent.push((clock, out.len() as u32));
+                } else {
+                    out.truncate(start);
+                }
+            }
+        }
+        io.worked += clock - begin;
+        if let Some(v) = io.busy.as_deref_mut() {
+            mark_period(v, begin, clock);
+        }
+        from = to as usize;
+    }
+    io.clock = clock;
+    io.n.add(&n);
+}
+
+/// The arithmetic of a whole batch on a slot holding its whole layer (see [`PLayer::full`]),
+/// first of [`serve_split`]'s two passes: every event (each of its `val` repetitions) in
+/// order, its rows on kernel `k`, its firing neurons appended to `spk`; per repetition,
+/// `(synaptic operations, end of its spikes in spk)` to `recs`. Without the congestion
+/// balancer nothing here depends on time, so the timing pass can come after it.
+#[inline(always)]
+fn integrate_batch<K: ChipRow>(
+    k: K,
+    rk: &K::Rule,
+    p: &PLayer,
+    v: &mut [i16],
+    events: &[Msg],
+    spk: &mut Vec<u32>,
+    recs: &mut Vec<(u32, u32)>,
+) {
+    let f = p.f;
+    let ws = p.span_weights16();
+    match p.conv_spans() {
+        Some((dpos, dw)) => {
+            // Convolutions: a few short rows per event, one vector each where they fit.
+            let dq = dpos * f;
+            for &(idx, val) in events {
+                if val <= 0 {
+                    continue;
+                }
+                let r = p.rf_at(idx as usize);
+                let (pos, rows) = (r.pos as usize, r.rows as usize);
+                let len = r.n as usize * f;
+                for _ in 0..val {
+                    let (mut q, mut wo) = (pos * f, r.w as usize);
+                    if len <= 16 {
+                        for _ in 0..rows {
+                            k.short_row(rk, &mut v[q..], &ws[wo..], len, q as u32, spk);
+                            q += dq;
+                            wo = wo.wrapping_sub(dw);
+                        }
+                    } else {
+                        for _ in 0..rows {
+                            k.row(rk, &mut v[q..], &ws[wo..], len, q as u32, spk);
+                            q += dq;
+                            wo = wo.wrapping_sub(dw);
+                        }
+                    }
+                    recs.push(((len * rows) as u32, spk.len() as u32));
+                }
+            }
+        }
+        None => {
+            // Linear layers: one row of every neuron per event.
+            for &(idx, val) in events {
+                let (_, _, wb, _, _, _) = p.spans(idx as usize);
+                for _ in 0..val.max(0) {
+                    k.row(rk, v, &ws[wb..], f, 0, spk);
+                    recs.push((f as u32, spk.len() as u32));
+                }
+            }
+        }
+    }
+}
+
+/// [`serve_events`] in two passes, for a slot holding its whole layer without the
+/// congestion balancer: [`integrate_batch`], then the timing and the output event by event
+/// from its records (what `serve_events` computes, in the same order). The arithmetic's
+/// loop then holds only what it reads, and the bookkeeping's only what it counts.
+#[inline(always)]
+fn serve_split<K: ChipRow>(
+    k: K,
+    p: &PLayer,
+    rule: &Rule16,
+    c: BatchRule,
+    events: &[Msg],
+    groups: &[(Ps, u32)],
+    io: &mut BatchIo<'_>,
+) {
+    let rk = k.prepare(rule);
+    let BatchRule {
+        tm, fan, decimate, ..
+    } = c;
+    let LayerState {
+        v16,
+        spikes,
+        out_sum,
+        decimator,
+        ..
+    } = &mut *io.st;
+    let (recs, spk, out, sent) = (&mut *io.tg, &mut *io.spk, &mut *io.out, &mut *io.sent);
+    recs.clear();
+    spk.clear();
+    integrate_batch(k, &rk, p, v16, events, spk, recs);
+    let (post_off, post_tg) = (&p.post_off[..], &p.post_tg[..]);
+    let mut n = Counts::default();
+    let mut clock = io.clock;
+    let (mut from, mut rec, mut prev) = (0, 0, 0);
+    for &(arrival, to) in groups {
+        clock = clock.max(arrival);
+        let begin = clock;
+        // The group's repetitions, in `recs`' order.
+        let reps: usize = events[from..to as usize]
+            .iter()
+            .map(|e| e.1.max(0) as usize)
+            .sum();
+        for &(syn, end) in &recs[rec..rec + reps] {
+            let fired = &spk[prev as usize..end as usize];
+            prev = end;
+            let start = out.len();
+            for &q in fired {
+                let q = q as usize;
+                if let Some(x) = spikes.get_mut(q) {
+                    *x += 1;
+                }
+                if decimate > 0 {
+                    *decimator += 1;
+                    if *decimator & ((1 << decimate) - 1) != 0 {
+                        n.decimated_spikes += 1;
+                        continue;
+                    }
+                }
+                for &t in &post_tg[post_off[q] as usize..post_off[q + 1] as usize] {
+                    if let Some(x) = out_sum.get_mut(t as usize) {
+                        *x += 1;
+                    }
+                    out.push((t, 1));
+                }
+            }
+            let made = (out.len() - start) as u64;
+            clock += tm.msg_in
+                + u64::from(syn) * tm.synop
+                + fired.len() as u64 * tm.spike
+                + made * fan * tm.msg_out;
+            n.synops += u64::from(syn);
+            if made > 0 && fan > 0 {
+                sent.push((clock, out.len() as u32));
+            } else {
+                out.truncate(start);
+            }
+        }
+        rec += reps;
+        io.worked += clock - begin;
+        if let Some(v) = io.busy.as_deref_mut() {
+            mark_period(v, begin, clock);
+        }
+        from = to as usize;
+    }
+    n.spikes = spk.len() as u64;
+    n.messages_in = rec as u64;
+    io.clock = clock;
+    io.n.add(&n);
+}
+
+#[cfg(test)]
+thread_local! {
+    static PER_EVENT: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Tests: this thread's chip-rule batches take [`serve_events`] even where
+/// [`serve_split`] applies (`true`), or the engine's choice (`false`).
+#[cfg(test)]
+pub(in crate::engine) fn force_per_event(on: bool) {
+    PER_EVENT.with(|p| p.set(on));
+}
+
+#[inline(always)]
+fn per_event_forced() -> bool {
+    #[cfg(test)]
+    return PER_EVENT.with(|p| p.get());
+    #[cfg(not(test))]
+    false
+}
+
+/// [`serve_events`] on the CPU's best kernel: AVX2 where it has it (checked at run time by
+/// `pulp`; the whole loop in the token's target-feature context, so that the kernel
+/// inlines), else the portable one. The states are the same integers either way.
+fn serve_events_best(
+    p: &PLayer,
+    s: usize,
+    rule: &Rule16,
+    c: BatchRule,
+    events: &[Msg],
+    groups: &[(Ps, u32)],
+    io: &mut BatchIo<'_>,
+) {
+    let split = p.full && !c.balancer && !per_event_forced();
+    #[cfg(target_arch = "x86_64")]
+    if let Some(simd) = super::avx2() {
+        return simd.vectorize(
+            #[inline(always)]
+            || {
+                if split {
+                    serve_split(Avx2(simd), p, rule, c, events, groups, io)
+                } else {
+                    serve_events(Avx2(simd), p, s, rule, c, events, groups, io)
+                }
+            },
+        );
+    }
+    if split {
+        serve_split(Portable, p, rule, c, events, groups, io)
+    } else {
+        serve_events(Portable, p, s, rule, c, events, groups, io)
+    }
 }
 
 impl Sim<'_> {
@@ -108,73 +618,46 @@ impl Sim<'_> {
         let Some(rule) = &p.rule else {
             return;
         };
-        let tm = eng.tm;
-        let dests = &eng.dests[l][s];
-        let fan = dests.len() as u64;
-        let mut clock = self.cores[slot.core].busy_until;
-        let mut busy = 0;
-        let mut spk = std::mem::take(&mut self.spk);
-        let mut tg = std::mem::take(&mut self.tg);
-        let mut out: Vec<Msg> = self.pool.pop().unwrap_or_default();
-        // Counted here and stored once per batch.
-        let mut n = Counts::default();
+        let fan = eng.dests[l][s].len() as u64;
         let whole = [(t, events.len() as u32)];
         let groups = if groups.is_empty() {
             &whole[..]
         } else {
             groups
         };
-        let (balancer, decimate) = (eng.chip_rule.balancer, eng.chip_rule.decimate);
-        let mut from = 0;
-        for &(arrival, to) in groups {
-            clock = clock.max(arrival);
-            let begin = clock;
-            for &(idx, val) in &events[from..to as usize] {
-                for _ in 0..val.max(0) {
-                    if balancer && clock > arrival {
-                        // The congestion balancer drops what arrives while the core works.
-                        n.dropped_events += 1;
-                        continue;
-                    }
-                    spk.clear();
-                    let st = &mut self.ls[l];
-                    let syn =
-                        chip_integrate(p, s, &mut st.v16, idx as usize, rule, &mut tg, &mut spk);
-                    for &q in &spk {
-                        if let Some(n) = st.spikes.get_mut(q as usize) {
-                            *n += 1;
-                        }
-                        if decimate > 0 {
-                            st.decimator += 1;
-                            if st.decimator & ((1 << decimate) - 1) != 0 {
-                                n.decimated_spikes += 1;
-                                continue;
-                            }
-                        }
-                        for &t in p.post_of(q as usize) {
-                            if let Some(n) = st.out_sum.get_mut(t as usize) {
-                                *n += 1;
-                            }
-                            out.push((t, 1));
-                        }
-                    }
-                    let msgs = out.len() as u64 * fan;
-                    clock += tm.msg_in
-                        + syn as u64 * tm.synop
-                        + spk.len() as u64 * tm.spike
-                        + msgs * tm.msg_out;
-                    n.synops += syn as u64;
-                    n.spikes += spk.len() as u64;
-                    n.messages_in += 1;
-                    if !out.is_empty() && fan > 0 {
-                        self.emit(l, s, clock, &out);
-                    }
-                    out.clear();
-                }
+        let c = BatchRule {
+            tm: eng.tm,
+            fan,
+            balancer: eng.chip_rule.balancer,
+            decimate: eng.chip_rule.decimate,
+        };
+        let mut spk = std::mem::take(&mut self.spk);
+        let mut tg = std::mem::take(&mut self.tg);
+        let mut out: Vec<Msg> = self.pool.pop().unwrap_or_default();
+        out.clear();
+        let mut sent: Vec<(Ps, u32)> = self.gpool.pop().unwrap_or_default();
+        sent.clear();
+        let mut io = BatchIo {
+            st: &mut self.ls[l],
+            tg: &mut tg,
+            spk: &mut spk,
+            out: &mut out,
+            sent: &mut sent,
+            busy: self.busy.get_mut(slot.core),
+            clock: self.cores[slot.core].busy_until,
+            worked: 0,
+            n: Counts::default(),
+        };
+        serve_events_best(p, s, rule, c, events, groups, &mut io);
+        let (clock, busy, mut n) = (io.clock, io.worked, io.n);
+        if self.coalesce {
+            self.emit_all(l, s, &sent, &out);
+        } else {
+            let mut from = 0;
+            for &(depart, to) in &sent {
+                self.emit(l, s, depart, &out[from..to as usize]);
+                from = to as usize;
             }
-            busy += clock - begin;
-            self.mark_busy(slot.core, begin, clock);
-            from = to as usize;
         }
         n.neuron_updates = n.synops;
         self.flush(l, s);
@@ -186,7 +669,10 @@ impl Sim<'_> {
         }
         self.spk = spk;
         self.tg = tg;
+        out.clear();
         self.pool.push(out);
+        sent.clear();
+        self.gpool.push(sent);
         let c = &mut self.cores[slot.core];
         c.busy_ps += busy;
         c.busy_until = clock;
@@ -288,6 +774,48 @@ impl Sim<'_> {
         }
     }
 
+    /// [`Self::emit`] for each of a batch's events with output, coalescing: event `i`
+    /// leaves at `sent[i].0` with the packets of `out` up to `sent[i].1` (from the end of
+    /// the previous one's). The routes are charged in event order and, within an event, in
+    /// destination order, as `emit` charges them (destinations' paths may share links); each
+    /// destination's pending batch takes all of `out` at once.
+    fn emit_all(&mut self, l: usize, s: usize, sent: &[(Ps, u32)], out: &[Msg]) {
+        let Some(&(_, last)) = sent.last() else {
+            return;
+        };
+        let eng = self.eng;
+        let dests = &eng.dests[l][s];
+        if self.pend.len() < dests.len() {
+            self.pend.resize_with(dests.len(), Pending::default);
+        }
+        let (mut msgs, mut ew, mut ns) = (0, 0, 0);
+        let mut from = 0;
+        for &(depart, to) in sent {
+            let packets = u64::from(to - from);
+            for (k, d) in dests.iter().enumerate() {
+                let r = self.mesh.send_path(&d.path, depart, packets);
+                msgs += packets;
+                ew += r.hops_ew;
+                ns += r.hops_ns;
+                let pend = &mut self.pend[k];
+                // The pending events grow by all of `out` below, after the routes.
+                let at = pend.events.len() as u32 + to;
+                pend.groups.push((r.arrival, at));
+            }
+            from = to;
+        }
+        for pend in &mut self.pend[..dests.len()] {
+            if pend.events.capacity() == 0 {
+                pend.events = self.pool.pop().unwrap_or_default();
+            }
+            pend.events.extend_from_slice(&out[..last as usize]);
+        }
+        let sc = &mut self.ls[l].slot_counts[s];
+        sc.messages_out += msgs;
+        sc.hops_ew += ew;
+        sc.hops_ns += ns;
+    }
+
     /// Queues every destination's pending batch of slot `s` of layer `l`.
     fn flush(&mut self, l: usize, s: usize) {
         for k in 0..self.eng.dests[l][s].len().min(self.pend.len()) {
@@ -323,5 +851,88 @@ impl Sim<'_> {
                 tally: None,
             },
         );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::Reset;
+    use crate::neuron::dynapcnn::{event, IfParams, ROW_SLACK};
+    use rand::{RngExt, SeedableRng};
+
+    /// The row kernels (the AVX2 one whole and as one short block, the portable one) leave
+    /// exactly the states [`event`] leaves neuron by neuron, the lanes past the row and the
+    /// neurons before it untouched, and list the firing neurons in order: over thresholds
+    /// within and beyond the 16-bit state, both resets, `min_v` floors, saturating sums and
+    /// rows of 0 to 70 neurons at any offset.
+    #[test]
+    fn row_kernels_equal_the_rule_neuron_by_neuron() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(15);
+        let mut fired = 0;
+        for case in 0..3000 {
+            let wide = case % 5 == 0;
+            let params = IfParams {
+                threshold: if case % 17 == 0 {
+                    rng.random_range(32_000..40_000)
+                } else {
+                    rng.random_range(1..300)
+                },
+                min_v: if wide {
+                    -32768
+                } else {
+                    rng.random_range(-300..=0)
+                },
+                reset: if case % 3 == 0 {
+                    Reset::Zero
+                } else {
+                    Reset::Subtract
+                },
+                multi_spike: false,
+            };
+            let rule = Rule16::new(&params);
+            let len = rng.random_range(0..=70usize);
+            let off = rng.random_range(0..20usize);
+            let base = rng.random_range(0..1000u32);
+            let span = if wide {
+                i16::MIN..=i16::MAX
+            } else {
+                -300..=300
+            };
+            let v0: Vec<i16> = (0..off + len + ROW_SLACK)
+                .map(|_| rng.random_range(span.clone()))
+                .collect();
+            let w: Vec<i16> = (0..len + ROW_SLACK)
+                .map(|_| rng.random_range(span.clone()))
+                .collect();
+            let mut want = v0.clone();
+            let mut want_spk = Vec::new();
+            for k in 0..len {
+                let mut x = i32::from(want[off + k]);
+                if event(&mut x, i32::from(w[k]), &params) {
+                    want_spk.push(base + k as u32);
+                }
+                want[off + k] = x as i16;
+            }
+            fired += want_spk.len();
+            let (mut v, mut spk) = (v0.clone(), Vec::new());
+            Portable.row(&rule, &mut v[off..], &w, len, base, &mut spk);
+            assert_eq!((&v, &spk), (&want, &want_spk), "portable, case {case}");
+            #[cfg(target_arch = "x86_64")]
+            if let Some(simd) = pulp::x86::V3::try_new() {
+                let k = Avx2(simd);
+                let r = k.prepare(&rule);
+                let (mut v, mut spk) = (v0.clone(), Vec::new());
+                k.row(&r, &mut v[off..], &w, len, base, &mut spk);
+                assert_eq!((&v, &spk), (&want, &want_spk), "avx2, case {case}");
+                if len <= 16 {
+                    let (mut v, mut spk) = (v0.clone(), Vec::new());
+                    k.short_row(&r, &mut v[off..], &w, len, base, &mut spk);
+                    assert_eq!((&v, &spk), (&want, &want_spk), "avx2 short, case {case}");
+                }
+            }
+        }
+        // Not vacuous: many neurons fired.
+        assert!(fired > 10_000, "{fired}");
     }
 }
