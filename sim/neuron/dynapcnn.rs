@@ -197,6 +197,19 @@ pub fn event(v: &mut i32, w: i32, p: &IfParams) -> bool {
     fired
 }
 
+/// Where a row kernel ([`Rule16::row`]) puts the indices of the neurons that fire, in order.
+pub trait SpikeSink {
+    /// Appends neuron `q`.
+    fn push(&mut self, q: u32);
+}
+
+impl SpikeSink for Vec<u32> {
+    #[inline(always)]
+    fn push(&mut self, q: u32) {
+        Vec::push(self, q);
+    }
+}
+
 /// Neurons per block of [`Rule16::row`]: one SSE vector of 16-bit words.
 pub const LANES: usize = 8;
 
@@ -276,7 +289,7 @@ impl Rule16 {
     /// tail). Each block is updated branch-free; only a block with a spike goes back over
     /// its lanes.
     #[inline(always)]
-    pub fn row(&self, v: &mut [i16], w: &[i16], len: usize, base: u32, spk: &mut Vec<u32>) {
+    pub fn row<S: SpikeSink>(&self, v: &mut [i16], w: &[i16], len: usize, base: u32, spk: &mut S) {
         let (full, tail) = (len / LANES, len % LANES);
         let n = (full + (tail > 0) as usize) * LANES;
         // One bounds check for the whole row; the blocks below iterate within it.
@@ -300,13 +313,13 @@ impl Rule16 {
     /// The rule on one block of [`LANES`] neurons, lanes where `live` is 0 left as they
     /// were; the firing ones are pushed as `base + lane`.
     #[inline(always)]
-    fn block(
+    fn block<S: SpikeSink>(
         &self,
         x: &mut [i16; LANES],
         wi: &[i16; LANES],
         live: &[i16; LANES],
         base: u32,
-        spk: &mut Vec<u32>,
+        spk: &mut S,
     ) {
         let mut y = [0i16; LANES];
         let mut m = [0i16; LANES];
@@ -330,7 +343,7 @@ impl Rule16 {
 /// rare and the unrolled lanes would crowd the hot loop out of its caller.
 #[cold]
 #[inline(never)]
-fn spikes_of(m: &[i16; LANES], base: u32, spk: &mut Vec<u32>) {
+fn spikes_of<S: SpikeSink>(m: &[i16; LANES], base: u32, spk: &mut S) {
     for (k, &f) in m.iter().enumerate() {
         if f != 0 {
             spk.push(base + k as u32);

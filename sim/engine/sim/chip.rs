@@ -10,7 +10,7 @@ use crate::engine::core::Counts;
 use crate::engine::program::PLayer;
 use crate::engine::queue::{Phase, Ps};
 use crate::engine::{Mode, Tm};
-use crate::neuron::dynapcnn::Rule16;
+use crate::neuron::dynapcnn::{Rule16, SpikeSink};
 
 /// A chip-rule slot's output for one destination, not yet queued (see [`Sim::emit`]).
 #[derive(Default)]
@@ -27,6 +27,9 @@ trait ChipRow: Copy {
     /// The layer's rule as this kernel applies it, worked out once per batch.
     type Rule: Copy;
     fn prepare(self, rule: &Rule16) -> Self::Rule;
+    /// Runs `f` where this kernel's instructions are enabled (AVX2: in `pulp`'s
+    /// target-feature context, so that the kernel inlines into `f`).
+    fn run<R>(self, f: impl FnOnce() -> R) -> R;
     fn row(
         self,
         r: &Self::Rule,
@@ -34,7 +37,7 @@ trait ChipRow: Copy {
         w: &[i16],
         len: usize,
         base: u32,
-        spk: &mut Vec<u32>,
+        spk: &mut impl SpikeSink,
     );
     /// [`Self::row`] for `len <= 16` (a convolution's row: its positions times its
     /// channels), where a kernel can take the row as one block.
@@ -46,7 +49,7 @@ trait ChipRow: Copy {
         w: &[i16],
         len: usize,
         base: u32,
-        spk: &mut Vec<u32>,
+        spk: &mut impl SpikeSink,
     ) {
         self.row(r, v, w, len, base, spk);
     }
@@ -60,7 +63,19 @@ impl ChipRow for Portable {
         *rule
     }
     #[inline(always)]
-    fn row(self, r: &Rule16, v: &mut [i16], w: &[i16], len: usize, base: u32, spk: &mut Vec<u32>) {
+    fn run<R>(self, f: impl FnOnce() -> R) -> R {
+        f()
+    }
+    #[inline(always)]
+    fn row(
+        self,
+        r: &Rule16,
+        v: &mut [i16],
+        w: &[i16],
+        len: usize,
+        base: u32,
+        spk: &mut impl SpikeSink,
+    ) {
         r.row(v, w, len, base, spk);
     }
 }
@@ -101,6 +116,10 @@ const LIVE16: [[i16; 16]; 17] = {
 impl ChipRow for Avx2 {
     type Rule = Rule256;
     #[inline(always)]
+    fn run<R>(self, f: impl FnOnce() -> R) -> R {
+        self.0.vectorize(f)
+    }
+    #[inline(always)]
     fn prepare(self, rule: &Rule16) -> Rule256 {
         let avx = self.0.avx;
         let (thr, fire, min_v, sub, keep) = rule.lanes();
@@ -114,7 +133,15 @@ impl ChipRow for Avx2 {
     }
 
     #[inline(always)]
-    fn row(self, r: &Rule256, v: &mut [i16], w: &[i16], len: usize, base: u32, spk: &mut Vec<u32>) {
+    fn row(
+        self,
+        r: &Rule256,
+        v: &mut [i16],
+        w: &[i16],
+        len: usize,
+        base: u32,
+        spk: &mut impl SpikeSink,
+    ) {
         let (full, tail) = (len / 16, len % 16);
         let n = (full + (tail > 0) as usize) * 16;
         let (v, w) = (&mut v[..n], &w[..n]);
@@ -145,7 +172,7 @@ impl ChipRow for Avx2 {
         w: &[i16],
         len: usize,
         base: u32,
-        spk: &mut Vec<u32>,
+        spk: &mut impl SpikeSink,
     ) {
         let (Some(x), Some(wi)) = (v.first_chunk_mut::<16>(), w.first_chunk::<16>()) else {
             // Short of slack (never, see `ROW_SLACK`): the general row checks and panics.
@@ -193,7 +220,7 @@ fn block256(
 /// in lane order.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
-fn lanes_of(m: u32, base: u32, spk: &mut Vec<u32>) {
+fn lanes_of(m: u32, base: u32, spk: &mut impl SpikeSink) {
     let mut m = m & 0x5555_5555;
     while m != 0 {
         spk.push(base + (m.trailing_zeros() >> 1));
@@ -363,27 +390,97 @@ fn serve_events<K: ChipRow>(
     io.n.add(&n);
 }
 
+/// Spikes written into a buffer given room beforehand ([`Fired::room`], for as many
+/// spikes as an event can make): the row loops then hold no growth path, whose call had the
+/// compiler keep their counters on the stack.
+struct Fired {
+    /// `buf[..n]` the spikes so far, the rest room.
+    buf: Vec<u32>,
+    n: usize,
+}
+
+impl SpikeSink for Fired {
+    #[inline(always)]
+    fn push(&mut self, q: u32) {
+        // In bounds after `room` (a bound check's panic, not a growth call, otherwise).
+        self.buf[self.n] = q;
+        self.n += 1;
+    }
+}
+
+impl Fired {
+    /// Makes room for `k` more spikes.
+    #[inline(always)]
+    fn room(&mut self, k: usize) {
+        if self.buf.len() - self.n < k {
+            self.grow(k);
+        }
+    }
+
+    #[cold]
+    #[inline(never)]
+    fn grow(&mut self, k: usize) {
+        let want = (self.n + k).max(2 * self.buf.len());
+        self.buf.resize(want, 0);
+    }
+}
+
 /// The arithmetic of a whole batch on a slot holding its whole layer (see [`PLayer::full`]),
-/// first of [`serve_split`]'s two passes: every event (each of its `val` repetitions) in
-/// order, its rows on kernel `k`, its firing neurons appended to `spk`; per repetition,
-/// `(synaptic operations, end of its spikes in spk)` to `recs`. Without the congestion
-/// balancer nothing here depends on time, so the timing pass can come after it.
+/// first of the two passes of the batch ([`time_batch`] is the second): every event (each
+/// of its `val` repetitions) in order, its rows on kernel `k`, its firing neurons appended
+/// to `spk`; per repetition, `(synaptic operations, end of its spikes in spk)` to `recs`.
+/// Without the congestion balancer nothing here depends on time, so the timing pass can
+/// come after it. A convolution's and a linear layer's loops are each their own function
+/// ([`integrate_conv`], [`integrate_linear`]): together in one, they spilled each other's
+/// counters.
 #[inline(always)]
 fn integrate_batch<K: ChipRow>(
     k: K,
-    rk: &K::Rule,
+    rule: &Rule16,
     p: &PLayer,
     v: &mut [i16],
     events: &[Msg],
     spk: &mut Vec<u32>,
     recs: &mut Vec<(u32, u32)>,
 ) {
-    let f = p.f;
-    let ws = p.span_weights16();
+    // One record per repetition, written in place (no growth path in the loops).
+    let reps: usize = events.iter().map(|e| e.1.max(0) as usize).sum();
+    recs.clear();
+    recs.resize(reps, (0, 0));
+    let mut fired = Fired {
+        buf: std::mem::take(spk),
+        n: 0,
+    };
     match p.conv_spans() {
-        Some((dpos, dw)) => {
-            // Convolutions: a few short rows per event, one vector each where they fit.
+        Some(steps) => integrate_conv(k, rule, p, steps, v, events, &mut fired, recs),
+        None => integrate_linear(k, rule, p, v, events, &mut fired, recs),
+    }
+    fired.buf.truncate(fired.n);
+    *spk = fired.buf;
+}
+
+/// [`integrate_batch`] on a convolution: a few short rows per event (`steps`: the position
+/// and weight steps from one row to the next), one vector each where they fit.
+#[allow(clippy::too_many_arguments)]
+#[inline(never)]
+fn integrate_conv<K: ChipRow>(
+    k: K,
+    rule: &Rule16,
+    p: &PLayer,
+    (dpos, dw): (usize, usize),
+    v: &mut [i16],
+    events: &[Msg],
+    fired: &mut Fired,
+    recs: &mut [(u32, u32)],
+) {
+    k.run(
+        #[inline(always)]
+        || {
+            let rk = k.prepare(rule);
+            let f = p.f;
+            let ws = p.span_weights16();
             let dq = dpos * f;
+            let mut rec = 0;
             for &(idx, val) in events {
                 if val <= 0 {
                     continue;
@@ -392,66 +489,82 @@ fn integrate_batch<K: ChipRow>(
                 let (pos, rows) = (r.pos as usize, r.rows as usize);
                 let len = r.n as usize * f;
                 for _ in 0..val {
+                    fired.room(len * rows);
                     let (mut q, mut wo) = (pos * f, r.w as usize);
                     if len <= 16 {
                         for _ in 0..rows {
-                            k.short_row(rk, &mut v[q..], &ws[wo..], len, q as u32, spk);
+                            k.short_row(&rk, &mut v[q..], &ws[wo..], len, q as u32, fired);
                             q += dq;
                             wo = wo.wrapping_sub(dw);
                         }
                     } else {
                         for _ in 0..rows {
-                            k.row(rk, &mut v[q..], &ws[wo..], len, q as u32, spk);
+                            k.row(&rk, &mut v[q..], &ws[wo..], len, q as u32, fired);
                             q += dq;
                             wo = wo.wrapping_sub(dw);
                         }
                     }
-                    recs.push(((len * rows) as u32, spk.len() as u32));
+                    recs[rec] = ((len * rows) as u32, fired.n as u32);
+                    rec += 1;
                 }
             }
-        }
-        None => {
-            // Linear layers: one row of every neuron per event.
+        },
+    )
+}
+
+/// [`integrate_batch`] on a linear layer: one row of every neuron per event.
+#[inline(never)]
+fn integrate_linear<K: ChipRow>(
+    k: K,
+    rule: &Rule16,
+    p: &PLayer,
+    v: &mut [i16],
+    events: &[Msg],
+    fired: &mut Fired,
+    recs: &mut [(u32, u32)],
+) {
+    k.run(
+        #[inline(always)]
+        || {
+            let rk = k.prepare(rule);
+            let f = p.f;
+            let ws = p.span_weights16();
+            let mut rec = 0;
             for &(idx, val) in events {
                 let (_, _, wb, _, _, _) = p.spans(idx as usize);
                 for _ in 0..val.max(0) {
-                    k.row(rk, v, &ws[wb..], f, 0, spk);
-                    recs.push((f as u32, spk.len() as u32));
+                    fired.room(f);
+                    k.row(&rk, v, &ws[wb..], f, 0, fired);
+                    recs[rec] = (f as u32, fired.n as u32);
+                    rec += 1;
                 }
             }
-        }
-    }
+        },
+    )
 }
 
-/// [`serve_events`] in two passes, for a slot holding its whole layer without the
-/// congestion balancer: [`integrate_batch`], then the timing and the output event by event
-/// from its records (what `serve_events` computes, in the same order). The arithmetic's
-/// loop then holds only what it reads, and the bookkeeping's only what it counts.
-#[inline(always)]
-fn serve_split<K: ChipRow>(
-    k: K,
+/// The second pass of a batch whose arithmetic [`integrate_batch`] did (its records in
+/// `io.tg`, its spikes in `io.spk`): the timing and the output event by event, what
+/// [`serve_events`] computes, in the same order. The arithmetic's loops then hold only
+/// what they read, and this one only what it counts.
+#[inline(never)]
+fn time_batch(
     p: &PLayer,
-    rule: &Rule16,
     c: BatchRule,
     events: &[Msg],
     groups: &[(Ps, u32)],
     io: &mut BatchIo<'_>,
 ) {
-    let rk = k.prepare(rule);
     let BatchRule {
         tm, fan, decimate, ..
     } = c;
     let LayerState {
-        v16,
         spikes,
         out_sum,
         decimator,
         ..
     } = &mut *io.st;
-    let (recs, spk, out, sent) = (&mut *io.tg, &mut *io.spk, &mut *io.out, &mut *io.sent);
-    recs.clear();
-    spk.clear();
-    integrate_batch(k, &rk, p, v16, events, spk, recs);
+    let (recs, spk, out, sent) = (&*io.tg, &*io.spk, &mut *io.out, &mut *io.sent);
     let (post_off, post_tg) = (&p.post_off[..], &p.post_tg[..]);
     let mut n = Counts::default();
     let mut clock = io.clock;
@@ -545,24 +658,24 @@ fn serve_events_best(
     io: &mut BatchIo<'_>,
 ) {
     let split = p.full && !c.balancer && !per_event_forced();
+    if split {
+        let (v, spk, recs) = (&mut io.st.v16, &mut *io.spk, &mut *io.tg);
+        #[cfg(target_arch = "x86_64")]
+        if let Some(simd) = super::avx2() {
+            integrate_batch(Avx2(simd), rule, p, v, events, spk, recs);
+            return time_batch(p, c, events, groups, io);
+        }
+        integrate_batch(Portable, rule, p, v, events, spk, recs);
+        return time_batch(p, c, events, groups, io);
+    }
     #[cfg(target_arch = "x86_64")]
     if let Some(simd) = super::avx2() {
         return simd.vectorize(
             #[inline(always)]
-            || {
-                if split {
-                    serve_split(Avx2(simd), p, rule, c, events, groups, io)
-                } else {
-                    serve_events(Avx2(simd), p, s, rule, c, events, groups, io)
-                }
-            },
+            || serve_events(Avx2(simd), p, s, rule, c, events, groups, io),
         );
     }
-    if split {
-        serve_split(Portable, p, rule, c, events, groups, io)
-    } else {
-        serve_events(Portable, p, s, rule, c, events, groups, io)
-    }
+    serve_events(Portable, p, s, rule, c, events, groups, io)
 }
 
 impl Sim<'_> {
