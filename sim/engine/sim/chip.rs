@@ -498,15 +498,39 @@ fn integrate_conv<K: ChipRow>(
                             wo = wo.wrapping_sub(dw);
                         }
                     } else {
-                        for _ in 0..rows {
-                            k.row(&rk, &mut v[q..], &ws[wo..], len, q as u32, fired);
-                            q += dq;
-                            wo = wo.wrapping_sub(dw);
-                        }
+                        long_rows(k, &rk, v, ws, (q, wo), (dq, dw), rows, len, fired);
                     }
                     recs[rec] = ((len * rows) as u32, fired.n as u32);
                     rec += 1;
                 }
+            }
+        },
+    )
+}
+
+/// [`integrate_conv`]'s rows of an event whose rows are longer than one vector (none on
+/// the shipped networks): out of line, so that the short rows' loop does not carry the
+/// general row's set-up.
+#[allow(clippy::too_many_arguments)]
+#[inline(never)]
+fn long_rows<K: ChipRow>(
+    k: K,
+    rk: &K::Rule,
+    v: &mut [i16],
+    ws: &[i16],
+    (mut q, mut wo): (usize, usize),
+    (dq, dw): (usize, usize),
+    rows: usize,
+    len: usize,
+    fired: &mut Fired,
+) {
+    k.run(
+        #[inline(always)]
+        || {
+            for _ in 0..rows {
+                k.row(rk, &mut v[q..], &ws[wo..], len, q as u32, fired);
+                q += dq;
+                wo = wo.wrapping_sub(dw);
             }
         },
     )
@@ -566,6 +590,13 @@ fn time_batch(
     } = &mut *io.st;
     let (recs, spk, out, sent) = (&*io.tg, &*io.spk, &mut *io.out, &mut *io.sent);
     let (post_off, post_tg) = (&p.post_off[..], &p.post_tg[..]);
+    let post = |q: u32| {
+        let q = q as usize;
+        &post_tg[post_off[q] as usize..post_off[q + 1] as usize]
+    };
+    // Events of one repetition each (every event inside the network): a group's records
+    // are its events.
+    let unit = events.iter().all(|e| e.1 == 1);
     let mut n = Counts::default();
     let mut clock = io.clock;
     let (mut from, mut rec, mut prev) = (0, 0, 0);
@@ -573,17 +604,20 @@ fn time_batch(
         clock = clock.max(arrival);
         let begin = clock;
         // The group's repetitions, in `recs`' order.
-        let reps: usize = events[from..to as usize]
-            .iter()
-            .map(|e| e.1.max(0) as usize)
-            .sum();
+        let reps: usize = if unit {
+            to as usize - from
+        } else {
+            events[from..to as usize]
+                .iter()
+                .map(|e| e.1.max(0) as usize)
+                .sum()
+        };
         for &(syn, end) in &recs[rec..rec + reps] {
             let fired = &spk[prev as usize..end as usize];
             prev = end;
             let start = out.len();
             for &q in fired {
-                let q = q as usize;
-                if let Some(x) = spikes.get_mut(q) {
+                if let Some(x) = spikes.get_mut(q as usize) {
                     *x += 1;
                 }
                 if decimate > 0 {
@@ -593,7 +627,7 @@ fn time_batch(
                         continue;
                     }
                 }
-                for &t in &post_tg[post_off[q] as usize..post_off[q + 1] as usize] {
+                for &t in post(q) {
                     if let Some(x) = out_sum.get_mut(t as usize) {
                         *x += 1;
                     }
@@ -630,8 +664,9 @@ thread_local! {
     static PER_EVENT: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
 }
 
-/// Tests: this thread's chip-rule batches take [`serve_events`] even where
-/// [`serve_split`] applies (`true`), or the engine's choice (`false`).
+/// Tests: this thread's chip-rule batches take [`serve_events`] even where the two-pass
+/// batch ([`integrate_batch`], [`time_batch`]) applies (`true`), or the engine's choice
+/// (`false`).
 #[cfg(test)]
 pub(in crate::engine) fn force_per_event(on: bool) {
     PER_EVENT.with(|p| p.set(on));
