@@ -1197,9 +1197,9 @@ mod tests {
     /// The DynapCNN chip rule's batch paths agree: AVX2 and portable rows, and the two-pass
     /// batch (arithmetic, then timing) against the event-by-event loop, give the same report
     /// to the picosecond and the same states and spikes in every layer; on the trained
-    /// network's mapped layout and on a layout with a layer split over two cores, with
-    /// multi-count input, output decimation and leak ticks, over frames that make every
-    /// layer spike.
+    /// network's mapped layout (also with biases that leak on slow-clock ticks, which makes
+    /// the batches uncoalesced, and output decimation) and on a layout with a layer split
+    /// over two cores, with multi-count input, over frames that make every layer spike.
     #[test]
     fn dynapcnn_batch_paths_equal_each_other() {
         let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
@@ -1215,12 +1215,29 @@ mod tests {
             steps: 2,
             ..RunOptions::default()
         };
+        // The trained layers have no biases: these leak (as the engine bench's leak case).
+        let mut biased = net.clone();
+        for l in &mut biased.layers {
+            let out = match &mut l.op {
+                crate::model::Op::Conv2d(cv) => {
+                    cv.bias = true;
+                    cv.out_channels
+                }
+                crate::model::Op::Linear(lin) => {
+                    lin.bias = true;
+                    lin.out_features
+                }
+                _ => continue,
+            };
+            l.bias = Some(vec![-0.02; out]);
+        }
         let engines = [
             Engine::new(&chip, &net, &mapped, &RunOptions::default()).unwrap(),
-            Engine::new(&chip, &net, &mapped, &leaky).unwrap(),
+            Engine::new(&chip, &biased, &mapped, &leaky).unwrap(),
             speck_ball(&[&[0], &[1, 2], &[3], &[4]], &RunOptions::default()),
         ];
         let mut spiked = vec![0u64; engines[0].prog.len()];
+        let mut leaked = 0;
         for eng in &engines {
             for (k, (cy, cx, r)) in [
                 (30.0f64, 34.0f64, 4.0f64),
@@ -1255,11 +1272,13 @@ mod tests {
                 let res = eng.simulate(&frame, false).unwrap();
                 for (s, l) in spiked.iter_mut().zip(&res.stats.layers) {
                     *s += l.counts.spikes;
+                    leaked += l.counts.leak_updates;
                 }
             }
         }
-        // Not vacuous: every layer spiked in some frame.
+        // Not vacuous: every layer spiked in some frame, and leak ticks ran.
         assert!(spiked.iter().all(|&s| s > 0), "{spiked:?}");
+        assert!(leaked > 0);
     }
 
     /// Coalesced chip-rule output (one queued batch per served batch and destination) gives
