@@ -197,8 +197,26 @@ pub fn event(v: &mut i32, w: i32, p: &IfParams) -> bool {
     fired
 }
 
+/// Where a row kernel ([`Rule16::row`]) puts the indices of the neurons that fire, in order.
+pub trait SpikeSink {
+    /// Appends neuron `q`.
+    fn push(&mut self, q: u32);
+}
+
+impl SpikeSink for Vec<u32> {
+    #[inline(always)]
+    fn push(&mut self, q: u32) {
+        Vec::push(self, q);
+    }
+}
+
 /// Neurons per block of [`Rule16::row`]: one SSE vector of 16-bit words.
 pub const LANES: usize = 8;
+
+/// Words of slack past the end of a chip-rule state or weight table: the widest row kernel's
+/// block (16 words, one AVX2 vector, in the engine's chip rule) reads up to that far past
+/// a row's last neuron, masked off. At least [`LANES`].
+pub const ROW_SLACK: usize = 16;
 
 /// `LIVE[j]`: all ones in the first `j` lanes. A table rather than `k < j` per lane, which the
 /// compiler widens to 64-bit compares that SSE2 lacks.
@@ -249,6 +267,19 @@ impl Rule16 {
         }
     }
 
+    /// The rule's constants, one lane each: `(threshold, fire mask, min_v, what a spike
+    /// subtracts, mask kept of the difference)`, as [`Self::row`] applies them (for kernels
+    /// of other widths).
+    pub fn lanes(&self) -> (i16, i16, i16, i16, i16) {
+        (
+            self.thr[0],
+            self.fire[0],
+            self.min_v[0],
+            self.sub[0],
+            self.keep[0],
+        )
+    }
+
     /// One event reaching the first `len` neurons of `v`, with weights `w`; pushes the
     /// index (plus `base`) of each neuron that fires to `spk`, in order. Same results as
     /// [`event`] per neuron.
@@ -258,7 +289,7 @@ impl Rule16 {
     /// tail). Each block is updated branch-free; only a block with a spike goes back over
     /// its lanes.
     #[inline(always)]
-    pub fn row(&self, v: &mut [i16], w: &[i16], len: usize, base: u32, spk: &mut Vec<u32>) {
+    pub fn row<S: SpikeSink>(&self, v: &mut [i16], w: &[i16], len: usize, base: u32, spk: &mut S) {
         let (full, tail) = (len / LANES, len % LANES);
         let n = (full + (tail > 0) as usize) * LANES;
         // One bounds check for the whole row; the blocks below iterate within it.
@@ -282,13 +313,13 @@ impl Rule16 {
     /// The rule on one block of [`LANES`] neurons, lanes where `live` is 0 left as they
     /// were; the firing ones are pushed as `base + lane`.
     #[inline(always)]
-    fn block(
+    fn block<S: SpikeSink>(
         &self,
         x: &mut [i16; LANES],
         wi: &[i16; LANES],
         live: &[i16; LANES],
         base: u32,
-        spk: &mut Vec<u32>,
+        spk: &mut S,
     ) {
         let mut y = [0i16; LANES];
         let mut m = [0i16; LANES];
@@ -312,7 +343,7 @@ impl Rule16 {
 /// rare and the unrolled lanes would crowd the hot loop out of its caller.
 #[cold]
 #[inline(never)]
-fn spikes_of(m: &[i16; LANES], base: u32, spk: &mut Vec<u32>) {
+fn spikes_of<S: SpikeSink>(m: &[i16; LANES], base: u32, spk: &mut S) {
     for (k, &f) in m.iter().enumerate() {
         if f != 0 {
             spk.push(base + k as u32);
