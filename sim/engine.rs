@@ -1119,7 +1119,7 @@ mod tests {
     /// Time-stepped batches integrated and counted as they are sent give exactly what
     /// batches carrying their events, integrated and counted as each is served, give:
     /// every count, time and energy of the frame, every layer's spikes and state, and
-    /// every step's trace. On the trained Loihi 2 ball network (`max_terms` steps) on its
+    /// every step's trace. On the trained Loihi 2 ball network (20 steps, as it runs) on its
     /// 5-core and mapped layouts (spatial tiles), and on Loihi 1 (event-timed steps, each
     /// spike sent as it fires; C-order chunks), over frames that make every layer spike.
     #[test]
@@ -1140,7 +1140,7 @@ mod tests {
             }
             for layout in layouts {
                 let opts = RunOptions {
-                    steps: 12,
+                    steps: 20,
                     ..RunOptions::default()
                 };
                 let eng = Engine::new(&chip, &net, &layout, &opts).unwrap();
