@@ -24,6 +24,28 @@ pub(crate) struct DatDecoder {
     blocks: (u64, u64),
 }
 
+/// Whether every record of `records` (at least one) is an event the exact loop takes as it
+/// is: inside the `width` x `height` sensor, polarity 0 or 1, time not below the one before
+/// (`last_ts` before the first) nor wrapping. Folded into sign bits and flags over the whole
+/// block (`inside` keeps bit 31 while every `x - width`, `y - height` and `p - 2` is
+/// negative), with no branch but the loops', so that LLVM vectorises them; inlined into
+/// the caller's target-feature context.
+#[inline(always)]
+fn checks(records: &[[u8; 8]], width: u32, height: u32, last_ts: u32) -> bool {
+    let ts = |c: &[u8; 8]| u64::from_le_bytes(*c) as u32;
+    let inside = records.iter().fold(!0u32, |a, c| {
+        let w = (u64::from_le_bytes(*c) >> 32) as u32;
+        let (x, y, p) = (w & 0x3fff, (w >> 14) & 0x3fff, w >> 28);
+        a & x.wrapping_sub(width) & y.wrapping_sub(height) & p.wrapping_sub(2)
+    });
+    let back = records.first().is_some_and(|c| ts(c) < last_ts)
+        || records
+            .iter()
+            .zip(&records[1..])
+            .fold(false, |b, (c, d)| b | (ts(d) < ts(c)));
+    inside >> 31 != 0 && !back
+}
+
 impl DatDecoder {
     pub fn new(g: Geometry) -> Self {
         DatDecoder {
@@ -112,33 +134,29 @@ impl DatDecoder {
     /// nor wrapping), appends them all to `out` and returns true; otherwise returns false
     /// with the decoder and `out` untouched.
     ///
-    /// Two passes with no branch but the loops': the checks first, folded into sign bits
-    /// and flags over the whole block (`inside` keeps bit 31 while every `x - width`,
-    /// `y - height` and `p - 2` is negative; `back` is set once a time is below the one
-    /// before), then, for a block that passes, the events appended by one `extend` over the
-    /// records, which writes each once with neither zeroing nor a capacity check. Each
-    /// pass's state stays in registers: in one fused pass, the state a closure shares with
-    /// `extend`'s loop lived in memory.
+    /// Two passes with no branch but the loops': the checks first ([`checks`], in AVX2
+    /// where the CPU has it), then, for a block that passes, the events appended by one
+    /// `extend` over the records, which writes each once with neither zeroing nor a
+    /// capacity check. Each pass's state stays in registers: in one fused pass, the state
+    /// a closure shares with `extend`'s loop lived in memory.
     #[inline(never)]
     fn decode_fast(&mut self, block: &[u8], out: &mut Vec<Event>) -> bool {
         let (width, height) = (self.width, self.height);
         // Each record is one 64-bit load: the time in the low half, the word in the high.
         let (records, _) = block.as_chunks::<8>();
-        let Some(first) = records.first() else {
+        let Some(end) = records.last() else {
             return true;
         };
-        let ts = |c: &[u8; 8]| u64::from_le_bytes(*c) as u32;
-        let inside = records.iter().fold(!0u32, |a, c| {
-            let w = (u64::from_le_bytes(*c) >> 32) as u32;
-            let (x, y, p) = (w & 0x3fff, (w >> 14) & 0x3fff, w >> 28);
-            a & x.wrapping_sub(width) & y.wrapping_sub(height) & p.wrapping_sub(2)
-        });
-        let back = ts(first) < self.last_ts
-            || records
-                .iter()
-                .zip(&records[1..])
-                .fold(false, |b, (c, d)| b | (ts(d) < ts(c)));
-        if inside >> 31 == 0 || back {
+        // The checks in AVX2 where the CPU has it (run time, `pulp`): the loops are the
+        // same, LLVM vectorises them twice as wide.
+        #[cfg(target_arch = "x86_64")]
+        let ok = match pulp::x86::V3::try_new() {
+            Some(simd) => simd.vectorize(|| checks(records, width, height, self.last_ts)),
+            None => checks(records, width, height, self.last_ts),
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let ok = checks(records, width, height, self.last_ts);
+        if !ok {
             return false;
         }
         // No wrap in the block (checked above): every time is this epoch plus the 32-bit
@@ -154,7 +172,7 @@ impl DatDecoder {
                 p: (w >> 28) as u8,
             }
         }));
-        let last = ts(&records[records.len() - 1]);
+        let last = u64::from_le_bytes(*end) as u32;
         self.last_ts = last;
         self.last_t = epoch + u64::from(last);
         true
@@ -288,6 +306,45 @@ mod tests {
             bytes.extend((x & 0x3fff | (y & 0x3fff) << 14 | p << 28).to_le_bytes());
         }
         bytes
+    }
+
+    /// The block checks give the same answer in the AVX2 context as compiled for the
+    /// baseline, on blocks with one record broken at each place.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn dat_checks_agree_in_avx2_and_portable_code() {
+        let Some(simd) = pulp::x86::V3::try_new() else {
+            return;
+        };
+        let mut rand = crate::trace::testdata::xorshift(7);
+        for len in [1usize, 2, 7, 8, 9, 33, 1024] {
+            for bad in 0..len.min(40) {
+                let mut t = 100u32;
+                let records: Vec<[u8; 8]> = (0..len)
+                    .map(|i| {
+                        t += (rand() % 3) as u32;
+                        let (mut x, mut y, mut p) = (rand() as u32 % 64, rand() as u32 % 48, 1);
+                        let mut ts = t;
+                        if i == bad {
+                            match rand() % 4 {
+                                0 => x = 64,
+                                1 => y = 48,
+                                2 => p = 2,
+                                _ => ts = if i == 0 { 50 } else { t - 5 },
+                            }
+                        }
+                        (u64::from(ts) | u64::from(x | y << 14 | p << 28) << 32).to_le_bytes()
+                    })
+                    .collect();
+                let plain = checks(&records, 64, 48, 90);
+                let wide = simd.vectorize(|| checks(&records, 64, 48, 90));
+                assert_eq!(plain, wide, "len {len}, bad {bad}");
+                assert!(
+                    !plain || len == 0,
+                    "len {len}, bad {bad}: the broken record passed"
+                );
+            }
+        }
     }
 
     proptest! {
