@@ -94,13 +94,33 @@ fn cd_run_len(words: &[[u8; 4]]) -> usize {
         .map_or(words.len(), |k| first + k)
 }
 
+/// The checks of a run of CD events: `inside` keeps bit 31 while every pixel is on the
+/// `width` x `height` sensor (`x - width` and `y - height` negative), and `down` says
+/// whether a word's time low bits fall below the word's before. Loops without a branch
+/// but their own, which LLVM vectorises; inlined into the caller's target-feature context.
+#[inline(always)]
+fn run_checks(words: &[[u8; 4]], width: u32, height: u32) -> (u32, bool) {
+    let word = |c: &[u8; 4]| u32::from_le_bytes(*c);
+    let low = |c: &[u8; 4]| (word(c) >> 22) & 63;
+    let inside = words.iter().fold(!0u32, |a, c| {
+        let w = word(c);
+        a & ((w >> 11) & 0x7ff).wrapping_sub(width) & (w & 0x7ff).wrapping_sub(height)
+    });
+    let down = words
+        .iter()
+        .zip(words.get(1..).unwrap_or(&[]))
+        .fold(false, |d, (c, e)| d | (low(e) < low(c)));
+    (inside, down)
+}
+
 impl Run {
     /// Appends the events of `words`, all CD events (type 0 or 1), to `out`.
     ///
     /// Two passes: the checks first (pixels on the sensor, times not going back: within a
     /// run the time is the base plus the word's 6 low bits, so it goes back exactly where
     /// those bits fall, or where the run's first time is below the last event's), folded
-    /// into `inside` and `back` by loops that LLVM vectorises; then one `extend` over the
+    /// into `inside` and `back` by loops that LLVM vectorises ([`run_checks`], in AVX2
+    /// where the CPU has it); then one `extend` over the
     /// words, which writes each event once with neither zeroing nor a capacity check. In
     /// one fused pass, the state a closure shares with `extend`'s loop lived in memory.
     #[inline(never)]
@@ -111,15 +131,15 @@ impl Run {
         let (width, height, base) = (self.width, self.height, self.base);
         let word = |c: &[u8; 4]| u32::from_le_bytes(*c);
         let low = |c: &[u8; 4]| (word(c) >> 22) & 63;
-        self.inside &= words.iter().fold(!0u32, |a, c| {
-            let w = word(c);
-            a & ((w >> 11) & 0x7ff).wrapping_sub(width) & (w & 0x7ff).wrapping_sub(height)
-        });
+        #[cfg(target_arch = "x86_64")]
+        let (inside, down) = match pulp::x86::V3::try_new() {
+            Some(simd) => simd.vectorize(|| run_checks(words, width, height)),
+            None => run_checks(words, width, height),
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let (inside, down) = run_checks(words, width, height);
+        self.inside &= inside;
         self.back |= (base + u64::from(low(first))).wrapping_sub(self.last);
-        let down = words
-            .iter()
-            .zip(&words[1..])
-            .fold(false, |d, (c, e)| d | (low(e) < low(c)));
         self.back |= u64::from(down) << 63;
         self.last = base + u64::from(low(end));
         out.extend(words.iter().map(move |c| {
@@ -465,6 +485,41 @@ mod tests {
                         .unwrap_or(len);
                     assert_eq!(cd_run_len(&words), plain, "len {len}, stop {stop}");
                 }
+            }
+        }
+    }
+
+    /// A run's checks give the same answer in the AVX2 context as compiled for the
+    /// baseline, on runs with one word off the sensor or back in time at each place.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn run_checks_agree_in_avx2_and_portable_code() {
+        let Some(simd) = pulp::x86::V3::try_new() else {
+            return;
+        };
+        let mut rand = crate::trace::testdata::xorshift(11);
+        for len in [0usize, 1, 2, 7, 8, 9, 33, 1024] {
+            for bad in 0..len.clamp(1, 40) {
+                let words: Vec<[u8; 4]> = (0..len)
+                    .map(|i| {
+                        let (mut x, mut y, mut low) =
+                            (rand() as u32 % 64, rand() as u32 % 48, 10 + i as u32 / 20);
+                        if i == bad {
+                            match rand() % 3 {
+                                0 => x = 64 + rand() as u32 % 8,
+                                1 => y = 48,
+                                _ if i > 0 => low = 0,
+                                _ => x = 100,
+                            }
+                        }
+                        (low.min(63) << 22 | x << 11 | y).to_le_bytes()
+                    })
+                    .collect();
+                let plain = run_checks(&words, 64, 48);
+                let wide = simd.vectorize(|| run_checks(&words, 64, 48));
+                assert_eq!(plain, wide, "len {len}, bad {bad}");
+                let ok = plain.0 >> 31 != 0 && !plain.1;
+                assert_eq!(ok, len == 0, "len {len}, bad {bad}: {plain:?}");
             }
         }
     }
