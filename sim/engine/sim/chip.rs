@@ -228,6 +228,39 @@ fn lanes_of(m: u32, base: u32, spk: &mut impl SpikeSink) {
     }
 }
 
+/// Neuron `q` of a layer fired: counted in `spikes`, passed through the output decimator
+/// (with `decimate` > 0 one spike in 2^`decimate` goes out), and when it goes out sent to
+/// each of its targets `post` (each counted in `out_sum`) as one event in `out`. Returns
+/// false for a spike the decimator dropped. The one rule for every chip-rule path: the
+/// per-event and two-pass batches and the leak ticks.
+#[inline(always)]
+fn fire_out(
+    q: u32,
+    spikes: &mut [u32],
+    decimator: &mut u64,
+    decimate: u32,
+    post: &[u32],
+    out_sum: &mut [i64],
+    out: &mut Vec<Msg>,
+) -> bool {
+    if let Some(x) = spikes.get_mut(q as usize) {
+        *x += 1;
+    }
+    if decimate > 0 {
+        *decimator += 1;
+        if *decimator & ((1 << decimate) - 1) != 0 {
+            return false;
+        }
+    }
+    for &t in post {
+        if let Some(x) = out_sum.get_mut(t as usize) {
+            *x += 1;
+        }
+        out.push((t, 1));
+    }
+    true
+}
+
 /// One event of the chip rule at input position `idx`: every neuron of slot `s` it reaches
 /// integrates it (rows on kernel `k`), and the ones that fire go to `spk` as channel-last
 /// indices `pos * F + f`, in target order. Returns the synaptic operations.
@@ -348,21 +381,17 @@ fn serve_events<K: ChipRow>(
                 let syn = chip_integrate(k, &rk, p, s, &mut st.v16, idx as usize, tg, spk);
                 let start = out.len();
                 for &q in spk.iter() {
-                    if let Some(x) = st.spikes.get_mut(q as usize) {
-                        *x += 1;
-                    }
-                    if decimate > 0 {
-                        st.decimator += 1;
-                        if st.decimator & ((1 << decimate) - 1) != 0 {
-                            n.decimated_spikes += 1;
-                            continue;
-                        }
-                    }
-                    for &t in p.post_of(q as usize) {
-                        if let Some(x) = st.out_sum.get_mut(t as usize) {
-                            *x += 1;
-                        }
-                        out.push((t, 1));
+                    let post = p.post_of(q as usize);
+                    if !fire_out(
+                        q,
+                        &mut st.spikes,
+                        &mut st.decimator,
+                        decimate,
+                        post,
+                        &mut st.out_sum,
+                        out,
+                    ) {
+                        n.decimated_spikes += 1;
                     }
                 }
                 let made = (out.len() - start) as u64;
@@ -617,21 +646,8 @@ fn time_batch(
             prev = end;
             let start = out.len();
             for &q in fired {
-                if let Some(x) = spikes.get_mut(q as usize) {
-                    *x += 1;
-                }
-                if decimate > 0 {
-                    *decimator += 1;
-                    if *decimator & ((1 << decimate) - 1) != 0 {
-                        n.decimated_spikes += 1;
-                        continue;
-                    }
-                }
-                for &t in post(q) {
-                    if let Some(x) = out_sum.get_mut(t as usize) {
-                        *x += 1;
-                    }
-                    out.push((t, 1));
+                if !fire_out(q, spikes, decimator, decimate, post(q), out_sum, out) {
+                    n.decimated_spikes += 1;
                 }
             }
             let made = (out.len() - start) as u64;
@@ -856,21 +872,17 @@ impl Sim<'_> {
                     continue;
                 }
                 c.spikes += 1;
-                if let Some(x) = st.spikes.get_mut(q as usize) {
-                    *x += 1;
-                }
-                if decimate > 0 {
-                    st.decimator += 1;
-                    if st.decimator & ((1 << decimate) - 1) != 0 {
-                        c.decimated_spikes += 1;
-                        continue;
-                    }
-                }
-                for &tq in p.post_of(q as usize) {
-                    if let Some(x) = st.out_sum.get_mut(tq as usize) {
-                        *x += 1;
-                    }
-                    out.push((tq, 1));
+                let post = p.post_of(q as usize);
+                if !fire_out(
+                    q,
+                    &mut st.spikes,
+                    &mut st.decimator,
+                    decimate,
+                    post,
+                    &mut st.out_sum,
+                    &mut out,
+                ) {
+                    c.decimated_spikes += 1;
                 }
             }
             let neurons = (slot.hi - slot.lo) as u64;
