@@ -19,9 +19,10 @@ use neurochip::track::{self, Track};
 /// Arguments of `neurochip track`.
 #[derive(Debug, clap::Args)]
 pub struct TrackArgs {
-    /// Chip name or file; with `--model`. Default: the three shipped trained ball detectors
-    /// on their chips (`models/ball-*-trained.toml`).
-    #[arg(long, requires = "model")]
+    /// Chip name or file, alone (its family's shipped trained ball detector, as `run` takes)
+    /// or with `--model`. Default: the three shipped trained ball detectors on their chips
+    /// (`models/ball-*-trained.toml`).
+    #[arg(long)]
     pub chip: Option<String>,
     /// Model file; with `--chip`.
     #[arg(long, requires = "chip")]
@@ -111,6 +112,10 @@ pub(super) fn tracks(a: &TrackArgs) -> anyhow::Result<(PathBuf, PathBuf, Vec<Tra
     );
     let pairs: Vec<(String, PathBuf)> = match (&a.chip, &a.model) {
         (Some(c), Some(m)) => vec![(c.clone(), m.clone())],
+        (Some(c), None) => vec![(
+            c.clone(),
+            PathBuf::from(neurochip::experiment::default_model(&load_chip(c)?)),
+        )],
         _ => DEFAULT_PAIRS
             .iter()
             .map(|&(c, m)| (c.to_string(), PathBuf::from(m)))

@@ -203,6 +203,30 @@ fn track_cli_runs_the_shipped_detectors() {
     assert!(r.stderr.contains("no/such.csv"), "{}", r.stderr);
 }
 
+/// `--chip` alone tracks with that chip family's shipped trained detector, as `run` does:
+/// the same report as naming the model (the model key included), on each family.
+#[test]
+fn track_chip_alone_takes_its_trained_model() {
+    for (chip, model) in [
+        ("speck2f", "models/ball-dynapcnn-trained.toml"),
+        ("akd1000", "models/ball-akida-trained.toml"),
+    ] {
+        let alone = neurochip(&["track", "--frames", "4", "--chip", chip, "--json"]);
+        assert_eq!(alone.code, 0, "{chip}: {}", alone.stderr);
+        let named = neurochip(&[
+            "track", "--frames", "4", "--chip", chip, "--model", model, "--json",
+        ]);
+        assert_eq!(named.code, 0, "{chip}: {}", named.stderr);
+        assert_eq!(alone.stdout, named.stdout, "{chip}");
+        let j: serde_json::Value = serde_json::from_str(&alone.stdout).unwrap();
+        assert_eq!(j["tracks"].as_array().unwrap().len(), 1);
+        assert_eq!(j["tracks"][0]["chip"], chip);
+    }
+    // A model still needs its chip.
+    let r = neurochip(&["track", "--model", "models/ball-akida-trained.toml"]);
+    assert_eq!(r.code, 2, "{}", r.stderr);
+}
+
 /// Weights of 0.3 (127 of a threshold of 423): one frame's blob gives each of its three
 /// columns' and rows' neurons 3 x 127 = 381, below threshold. Carried from frame to frame,
 /// frame k (from 1) fires where floor(381 k / 423) grows, that is on every frame but the
