@@ -485,19 +485,22 @@ fn check_akida(chip: &ChipSpec, net: &Network, p: &Placement) -> Result<(), Stri
                 {
                     return Err(format!("{} must run on CNPs", g.name));
                 }
-                // The NPs share the filters evenly (spatial splits only add NPs), so the
-                // busiest holds at least ceil(filters / NPs) of them.
                 let filters_per_np = c.out_channels.div_ceil(g.cores.len()).max(1);
                 let k = c.kernel[0];
-                let bits_per_channel =
-                    (filters_per_np * k * k) as f64 * l.quant.unwrap().weight_bits as f64 * 50.0
-                        / 48.0;
-                let units = ((bits_per_channel / 8.0 / 100.0).ceil() as u64).max(if k == 7 {
-                    3
-                } else {
-                    1
-                });
-                let bytes = l.in_shape.c as u64 * units * 100;
+                let wb = l.quant.unwrap().weight_bits as u64;
+                // A lower bound on what the vendor engine stores, from what akida 2.19.3
+                // reports on the virtual AKD1000 (`mem_info.weight_size`): filters take room
+                // in groups of 8 (1 and 8 5x5x3 filters at 4 bits: 300 B; 9: 600 B), each
+                // input channel holds its filters' taps in blocks of 100 B at 4 bits (50 B at
+                // 1-2 bits) with no more than the taps' own bits (8 5x5 filters at 4 bits,
+                // 800 bits, fill one block), and a 7x7 kernel at 4 bits takes 3 blocks for
+                // one group (2 channels: 600 B). The NPs share the filters evenly (spatial
+                // splits only add NPs), so the busiest holds ceil(filters / NPs) of them.
+                let block_bits = if wb >= 4 { 800 } else { 400 };
+                let tap_bits = filters_per_np.div_ceil(8) as u64 * 8 * (k * k) as u64 * wb;
+                let min_blocks = if k == 7 && wb >= 4 { 3 } else { 1 };
+                let units = tap_bits.div_ceil(block_bits).max(min_blocks);
+                let bytes = l.in_shape.c as u64 * units * block_bits / 8;
                 if filters_per_np > a.cnp_max_filters || bytes > a.np_weight_memory_bytes {
                     return Err(format!(
                         "{}: {filters_per_np} filters in {bytes} B per CNP",
@@ -536,6 +539,64 @@ fn check_akida(chip: &ChipSpec, net: &Network, p: &Placement) -> Result<(), Stri
         }
     }
     Ok(())
+}
+
+/// The proptest counterexample `cc c9ff...` (tests/proptest-regressions/map_props.txt):
+/// with 300 B of NP weight SRAM, a 5x5 convolution of 8 filters over 3 channels at 4 bits
+/// fits one CNP exactly. akida 2.19.3 on the virtual AKD1000 reports 300 B for it
+/// (`mem_info.weight_size`; 1 filter also 300 B, 9 filters 600 B): the checker's old
+/// 50/48 word overhead on the taps was wrong there, the mapper right. One byte less and
+/// the layer is refused by name.
+#[test]
+fn five_by_five_filters_fill_a_300_byte_np_exactly() {
+    let spec = NetSpec {
+        c: 1,
+        h: 6,
+        w: 6,
+        convs: vec![
+            ConvSpec {
+                out: 3,
+                k: 1,
+                stride: 1,
+                pad: 0,
+                pool: false,
+            },
+            ConvSpec {
+                out: 8,
+                k: 5,
+                stride: 1,
+                pad: 0,
+                pool: false,
+            },
+        ],
+        fcs: vec![1],
+        seed: 0,
+    };
+    let net = build(&spec, Flavour::Akida);
+    let map_with = |mem: u64| {
+        let mut chip = shipped("akd1000");
+        if let Family::Akida(a) = &mut chip.family {
+            a.np_weight_memory_bytes = mem;
+        }
+        let p = map::map(
+            &chip,
+            &net,
+            &MapOptions {
+                akida_mode: AkidaMode::Minimal,
+                ..MapOptions::default()
+            },
+        );
+        (chip, p)
+    };
+    let (chip, p) = map_with(300);
+    assert!(p.ok, "{:?}", p.violations);
+    let conv1 = p.layers.iter().find(|l| l.name == "conv1").unwrap();
+    assert_eq!(conv1.cores.len(), 1);
+    assert_eq!(conv1.np_weight_bytes, Some(300));
+    assert_eq!(check(&chip, &net, &p), Ok(()));
+    let (_, p) = map_with(299);
+    assert!(!p.ok);
+    assert!(names(&p).contains(&"cnp_weight_memory".to_string()));
 }
 
 fn check(chip: &ChipSpec, net: &Network, p: &Placement) -> Result<(), String> {
