@@ -30,6 +30,8 @@ enum Unit {
         mem: CnpMem,
         /// Input SRAM bytes of the largest spatial part on one NP.
         input_bytes: u64,
+        /// A plain convolution over one input channel (see [`one_channel_split_ok`]).
+        one_channel: bool,
     },
     /// A fully-connected layer on an FNP3 (on-chip weights) or an FNP2.
     Fnp {
@@ -88,6 +90,22 @@ fn act_bits(layer: &Layer) -> Option<u32> {
     }
 }
 
+/// Bits of the values a group reads: the network input's, or its source group's output
+/// bits, looking through groups with no weights (a flatten ahead of the first
+/// fully-connected layer reads the input unchanged: [vde] InputData of 4 bits into a
+/// FullyConnected maps on the akida 2.19.3 virtual AKD1000); 32 for raw potentials.
+fn input_bits(net: &Network, groups: &[Group], g: &Group) -> u32 {
+    let Some(&src) = g.inputs.first() else {
+        return net.input_spec.bits;
+    };
+    let s = &groups[src];
+    match group_act_bits(net, s) {
+        Some(b) => b,
+        None if s.weight_layer(net).is_none() => input_bits(net, groups, s),
+        None => 32,
+    }
+}
+
 /// Output bits of a group: its activation's, wherever in the group it sits (on the weight
 /// layer or on a pooling folded after it); `None` when the group outputs raw potentials.
 fn group_act_bits(net: &Network, g: &Group) -> Option<u32> {
@@ -99,9 +117,12 @@ fn weight_bits(layer: &Layer, default: u32) -> u32 {
 }
 
 /// True for a depthwise convolution (one filter per input channel) with nothing after it
-/// on its own path: the first half of a separable layer.
+/// on its own path: the first half of a separable layer. Over one input channel that is a
+/// plain one-filter convolution without activation, which with the pointwise half after it
+/// is the same separable layer ([vde] akida 2.19.3 maps SeparableConvolutional over one
+/// input channel as one CNP layer, without the one-channel filter rule of a plain one).
 fn is_depthwise(l: &Layer) -> bool {
-    matches!(&l.op, Op::Conv2d(c) if c.groups > 1 && c.groups == l.in_shape.c
+    matches!(&l.op, Op::Conv2d(c) if c.groups == l.in_shape.c
         && c.out_channels == l.in_shape.c)
         && matches!(l.neuron, Neuron::None)
 }
@@ -233,35 +254,9 @@ pub fn map(
         .enumerate()
         .map(|(gi, g)| classify(a, net, groups, gi, g, &mut v))
         .collect();
-    let max_filters = units
-        .iter()
-        .filter_map(|u| match u {
-            Unit::Cnp { filters, .. } => Some(*filters),
-            _ => None,
-        })
-        .max()
-        .unwrap_or(1);
     let chosen = match mode {
-        AkidaMode::Minimal => allocate(a, &units, usize::MAX),
-        AkidaMode::AllNps => {
-            let best = allocate(a, &units, usize::MAX);
-            // Fewer filters per CNP means more NPs; find the smallest cap that still needs
-            // no more sequences (and maps no fewer layers) than the minimal mapping.
-            let (mut lo, mut hi) = (1usize, max_filters.max(1));
-            while lo < hi {
-                let mid = lo + (hi - lo) / 2;
-                let t = allocate(a, &units, mid);
-                if t.failed.len() <= best.failed.len()
-                    && t.sequences <= best.sequences
-                    && t.passes <= best.passes
-                {
-                    hi = mid;
-                } else {
-                    lo = mid + 1;
-                }
-            }
-            allocate(a, &units, lo)
-        }
+        AkidaMode::Minimal => allocate(a, &units, a.cnp_max_filters),
+        AkidaMode::AllNps => all_nps(a, &units),
     };
     for (gi, g) in groups.iter().enumerate() {
         if depthwise_of(net, g).is_some() {
@@ -337,6 +332,22 @@ pub fn map(
             Some(need as f64),
             Some(have as f64),
             format!("layer `{name}` needs {need} {what}(s); the chip has {have}"),
+        ));
+    }
+    for &(gi, per) in &chosen.refused {
+        let name = groups[gi].name(net);
+        let filters = match units[gi] {
+            Unit::Cnp { filters, .. } => filters,
+            _ => 0,
+        };
+        v.push(Violation::new(
+            "one_channel_filters",
+            Some(name),
+            Some(per as f64),
+            None,
+            format!(
+                "layer `{name}` convolves one input channel with {filters} filters, {per} per NP; with one input channel and more than 16 filters the vendor needs an even number of groups of 8 filters on every NP"
+            ),
         ));
     }
     p.resources.cores = nps;
@@ -540,7 +551,9 @@ fn classify(
                 .iter()
                 .find(|l| matches!(&l.op, Op::Pool(p) if p.kind == PoolKind::Max))
             {
-                let out_w = net.layers[*g.layers.last().unwrap()].out_shape.w;
+                // The pool's own output: a flatten folded after it would read 1 wide ([vde]
+                // 16x43 -> 3x3 s3 valid -> 1x1 pool -> FullyConnected maps).
+                let out_w = pl.out_shape.w;
                 if out_w < 2 {
                     push(
                         "pool_larger_than_input",
@@ -643,14 +656,15 @@ fn classify(
                     format!("CNP stride {s} is only allowed with 3x3 kernels (kernel {k})"),
                 );
             }
-            if !(matches!(c.padding, Padding::Same)
-                || (k == 1 && c.padding == Padding::Explicit([0, 0])))
-            {
+            // [vde] "Only padding same is supported", also for a 1x1 kernel where `valid`
+            // computes the same thing (akida 2.19.3, virtual AKD1000, Padding.Valid at 1x1 and
+            // 3x3 refused).
+            if !matches!(c.padding, Padding::Same) {
                 push(
                     "padding",
                     None,
                     None,
-                    "CNP convolutions use `same` padding only".into(),
+                    "CNP convolutions use `same` padding only (the vendor refuses `valid` even for a 1x1 kernel)".into(),
                 );
             }
             for pl in &pools {
@@ -689,6 +703,32 @@ fn classify(
                     Some(*a.cnp_weight_bits.iter().max().unwrap() as f64),
                     format!("CNP weights must be {:?} bits", a.cnp_weight_bits),
                 );
+            } else if dw.is_some() && wb < 2 {
+                // [vde] "Separable CNP weights bitwidth must be 2 or 4" (akida 2.19.3,
+                // virtual AKD1000: 1-bit SeparableConvolutional refused, 2 and 4 map).
+                push(
+                    "weight_bits",
+                    Some(wb as f64),
+                    Some(2.0),
+                    format!("separable CNP weights must be 2 or 4 bits, not {wb}"),
+                );
+            }
+            // [vde] "When using Global Average Pooling, the output of the convolution must
+            // have at least 3 rows": akida's second dimension, our w (akida 2.19.3, virtual
+            // AKD1000: conv outputs 8x2, 3x2 and 5x1 (h x w) refused; 2x8, 2x3 and 1x5 map).
+            if let Some(gp) = pools.iter().find(|l| matches!(l.op, Op::GlobalAvgPool)) {
+                let ow = layer.out_shape.w;
+                if ow < 3 {
+                    push(
+                        "gap_input_width",
+                        Some(ow as f64),
+                        Some(3.0),
+                        format!(
+                            "global average pooling `{}` needs a convolution output at least 3 wide; this one is {ow}",
+                            gp.name
+                        ),
+                    );
+                }
             }
             let in_shape = conv_l.in_shape;
             let cin = in_shape.c;
@@ -720,10 +760,7 @@ fn classify(
                 .map(|n| filters.div_ceil(n))
                 .find(|&f| f <= limit && bytes(f) <= a.np_weight_memory_bytes)
                 .unwrap_or(1);
-            let in_bits = match g.inputs.first() {
-                None => net.input_spec.bits,
-                Some(&src) => group_act_bits(net, &groups[src]).unwrap_or(32),
-            };
+            let in_bits = input_bits(net, groups, g);
             let (spatial, input_bytes) = spatial_split(a, in_shape, k, in_bits);
             check_cnp_pools(a, &pools, c, in_shape, spatial, &mut push);
             Unit::Cnp {
@@ -732,6 +769,7 @@ fn classify(
                 spatial,
                 mem,
                 input_bytes,
+                one_channel: cin == 1 && dw.is_none(),
             }
         }
         Op::Linear(l) => {
@@ -753,10 +791,7 @@ fn classify(
                     format!("FNP weights must be {:?} bits", a.fnp_weight_bits),
                 );
             }
-            let in_bits = match g.inputs.first() {
-                None => net.input_spec.bits,
-                Some(&src) => group_act_bits(net, &groups[src]).unwrap_or(32),
-            };
+            let in_bits = input_bits(net, groups, g);
             if in_bits > a.fnp_max_input_bits {
                 push(
                     "fnp_input_bits",
@@ -861,10 +896,21 @@ fn stored_bits(wb: u32) -> u64 {
     }
 }
 
+/// Inputs of a fully-connected layer take FNP weight SRAM in blocks of this many: probed on
+/// the akida 2.19.3 virtual AKD1000 (`mem_info` of FullyConnected layers at 1..39, 48, 56,
+/// 64, 80, 100, 128, 200 and 256 inputs, 1, 2 and 4 bits), a unit takes
+/// `16 + ceil(n_in / 32) * 32 * bits / 8` bytes (4 bits: 40 B from 1 to 32 inputs, 64 B at
+/// 33..64, 112 B at 100 and 128, 184 B at 200).
+pub const FNP_INPUT_BLOCK: usize = 32;
+
 /// SRAM bytes a fully-connected layer takes on an FNP3: `units * (n_in * bits / 8 + 16)`
-/// packed 48 bits per 50-bit word (akida `virtual_devices.py`), in 4-byte words. The
-/// formula reproduces the engine's `mem_info` on every layer probed.
+/// with `n_in` rounded up to [`FNP_INPUT_BLOCK`] (that raw size is the engine's
+/// `mem_info.weight_size`), packed 48 bits per 50-bit word (akida `virtual_devices.py`), in
+/// 4-byte words. The packed size is what must fit the NP: [vde] at 2 inputs, 4 bits, 1025
+/// units (41,000 B raw, 42,712 packed) map on an FNP3 and 1100 (44,000 raw, 45,836 packed,
+/// over the 44,800 B) go to an FNP2.
 pub fn fnp3_bytes(n_in: usize, units: usize, wb: u32) -> u64 {
+    let n_in = n_in.div_ceil(FNP_INPUT_BLOCK) * FNP_INPUT_BLOCK;
     let raw = units as u64 * ((n_in as u64 * stored_bits(wb)).div_ceil(8) + 16);
     (50 * raw.div_ceil(4)).div_ceil(48) * 4
 }
@@ -914,9 +960,16 @@ fn cnp_tap_bits8(k: usize, wb: u32) -> u64 {
 /// How many NPs one filter block of a CNP layer is split over spatially: the fewest parts
 /// `n_h x n_w` (akida's first dimension, our `h`, in at most `cnp_max_width` rows; the second
 /// in at most `cnp_max_height` columns) whose largest part, with the `k - 1` rows or columns
-/// of overlap a split axis needs, fits the NP's input SRAM at `bits` per value. Probed on
-/// the akida 2.19.3 virtual AKD1000 (3x3 convs, 4-bit input): (100, 100, 64) -> 10 NPs (5 x 2),
-/// (100, 100, 256) -> 40, (16, 200, 256) -> 11, (64, 64, 8) -> 2, (32, 1000, 8) -> 4.
+/// of overlap a split axis needs and its rows rounded up to an even count, fits the NP's
+/// input SRAM at `bits` per value; among equally many, the fewest column parts. Probed on
+/// the akida 2.19.3 virtual AKD1000 (spatial partitions of mapped layers): 100x100x64 at 3x3
+/// and 4 bits -> 10 x 1 parts of 10 rows, 100x100x256 -> 10 x 4, 16x200x256 -> 1 x 11,
+/// 64x64x8 -> 2 x 1, 32x1000x8 -> 1 x 4; at 1x1 over 100 columns of 64 channels a part
+/// takes at most 12 rows (13 rows round to 14, 44,800 B; a 9-row input is reported as 10
+/// rows), and 38 rows split 4 x 1 (10 + 10 + 10 + 8), not 2 x 2. The even rows and the tie
+/// rule moved the NP count to the vendor's on 65 of 75 and 65 of 73 random layers (two
+/// samples, 8..160 x 8..300 x 8..256, kernels 1..7, 1..4 bits) from 59 and 62; the rest
+/// (the vendor takes more parts than this SRAM model needs) are not explained yet.
 /// Returns the NP count and the input bytes of the largest part (for the memory budget).
 fn spatial_split(a: &Akida, s: crate::model::Shape, k: usize, bits: u32) -> (usize, u64) {
     let min_h = s.h.div_ceil(a.cnp_max_width.max(1)).max(1);
@@ -924,6 +977,7 @@ fn spatial_split(a: &Akida, s: crate::model::Shape, k: usize, bits: u32) -> (usi
     let part_bytes = |nh: usize, nw: usize| {
         let halo = |n: usize| if n > 1 { k - 1 } else { 0 };
         let rows = s.h.div_ceil(nh) + halo(nh);
+        let rows = rows + rows % 2;
         let cols = s.w.div_ceil(nw) + halo(nw);
         (rows * cols * s.c * bits as usize).div_ceil(8) as u64
     };
@@ -931,11 +985,11 @@ fn spatial_split(a: &Akida, s: crate::model::Shape, k: usize, bits: u32) -> (usi
         return (min_h * min_w, part_bytes(min_h, min_w));
     };
     let mut best: Option<(usize, u64)> = None;
-    for nh in min_h..=s.h.max(1) {
-        if best.is_some_and(|(n, _)| nh * min_w >= n) {
+    for nw in min_w..=s.w.max(1) {
+        if best.is_some_and(|(n, _)| nw * min_h >= n) {
             break;
         }
-        if let Some(nw) = (min_w..=s.w.max(1)).find(|&nw| part_bytes(nh, nw) <= sram) {
+        if let Some(nh) = (min_h..=s.h.max(1)).find(|&nh| part_bytes(nh, nw) <= sram) {
             if best.is_none_or(|(n, _)| nh * nw < n) {
                 best = Some((nh * nw, part_bytes(nh, nw)));
             }
@@ -1018,6 +1072,64 @@ fn np_weight_bytes(u: &Unit, filter_cap: usize) -> Option<u64> {
     }
 }
 
+/// The vendor's AllNps search (`akida/mapping.py` `_map_search`, akida 2.19.3): start from
+/// the minimal mapping, then bisect the most filters per CNP between 0 and
+/// `cnp_max_filters`, keeping a cap whenever its mapping is at least as good as the best so
+/// far (more layers mapped, then fewer sequences, then fewer passes, then at least as many
+/// NPs) and moving up otherwise. Followed step by step, not as "the smallest cap that
+/// works": the one-channel rule ([`one_channel_split_ok`]) makes what maps non-monotone in
+/// the cap, and the vendor's path decides ([vde] 24 filters over one channel: 2 NPs of 12).
+fn all_nps(a: &Akida, units: &[Unit]) -> Allocation {
+    let score = |t: &Allocation| {
+        (
+            std::cmp::Reverse(t.failed.len() + t.refused.len()),
+            std::cmp::Reverse(t.sequences),
+            std::cmp::Reverse(t.passes),
+        )
+    };
+    let mut best = allocate(a, units, a.cnp_max_filters);
+    if !units.iter().any(|u| matches!(u, Unit::Cnp { .. })) {
+        return best;
+    }
+    let (mut lo, mut hi) = (0usize, a.cnp_max_filters);
+    while lo + 2 <= hi {
+        let cur = (lo + hi) / 2;
+        let t = allocate(a, units, cur);
+        let better = match score(&t).cmp(&score(&best)) {
+            std::cmp::Ordering::Greater => true,
+            std::cmp::Ordering::Less => false,
+            std::cmp::Ordering::Equal => t.nps >= best.nps,
+        };
+        if better {
+            best = t;
+            hi = cur;
+        } else {
+            lo = cur;
+        }
+    }
+    best
+}
+
+/// Whether a plain convolution over ONE input channel may put `per` filters on each of its
+/// NPs (the last holding the rest): with more than 16 filters in the layer, every NP must
+/// hold an even number of groups of 8. [vde] akida 2.19.3, virtual AKD1000, `Conv2D` over
+/// 16x16x1 at every filter count 1..40 and every `cnp_max_filters` 1..F: "With one input
+/// channel, the number of neurons per NP / 8 must be even" unless F <= 16 or every NP holds
+/// 9..16, 25..32, ... filters (24 as 12 + 12 maps, as 8 + 8 + 8 or 24 is refused; 17 never
+/// maps; 32 as 11 + 11 + 10 or 16 + 16 or 32 maps). Separable layers and two or more input
+/// channels map at every count.
+fn one_channel_split_ok(filters: usize, per: usize) -> bool {
+    if filters <= 16 {
+        return true;
+    }
+    let per = per.clamp(1, filters);
+    let n = filters.div_ceil(per);
+    let per = filters.div_ceil(n);
+    let last = filters - per * (n - 1);
+    let even = |f: usize| f.div_ceil(8).is_multiple_of(2);
+    even(per) && even(last)
+}
+
 /// Where one group landed: (sequence, NP ids, role, pass within the sequence).
 type Placed = (usize, Vec<usize>, NpType, usize);
 
@@ -1032,6 +1144,11 @@ struct Allocation {
     placed: Vec<Option<Placed>>,
     /// Groups that cannot be placed even on an empty chip.
     failed: Vec<usize>,
+    /// One-channel convolutions whose filter split the vendor refuses
+    /// ([`one_channel_split_ok`]), with the filters per NP.
+    refused: Vec<(usize, usize)>,
+    /// NPs placed, over all sequences and passes.
+    nps: usize,
 }
 
 /// Preference rank of an NP for a role: take NPs that can do nothing else first, so the
@@ -1100,6 +1217,8 @@ fn allocate(a: &Akida, units: &[Unit], filter_cap: usize) -> Allocation {
         passes: 1,
         placed: vec![None; units.len()],
         failed: vec![],
+        refused: vec![],
+        nps: 0,
     };
     let mut pass = 1;
     let mut free = vec![true; a.nps.len()];
@@ -1109,9 +1228,15 @@ fn allocate(a: &Akida, units: &[Unit], filter_cap: usize) -> Allocation {
                 filters,
                 cap,
                 spatial,
+                one_channel,
                 ..
             } => {
                 let per = cap.min(filter_cap).max(1);
+                if one_channel && !one_channel_split_ok(filters, per) {
+                    out.refused
+                        .push((gi, filters.div_ceil(filters.div_ceil(per.min(filters)))));
+                    continue;
+                }
                 (NpType::Cnp1, filters.div_ceil(per) * spatial)
             }
             Unit::Fnp { on_chip: true, .. } => (NpType::Fnp3, 1),
@@ -1119,6 +1244,7 @@ fn allocate(a: &Akida, units: &[Unit], filter_cap: usize) -> Allocation {
             _ => continue,
         };
         if let Some((ids, role)) = take_role(a, &mut free, role, n) {
+            out.nps += ids.len();
             out.placed[gi] = Some((out.sequences, ids, role, pass));
             continue;
         }
@@ -1133,6 +1259,7 @@ fn allocate(a: &Akida, units: &[Unit], filter_cap: usize) -> Allocation {
                     pass = 1;
                 }
                 free = fresh;
+                out.nps += ids.len();
                 out.placed[gi] = Some((out.sequences, ids, role, pass));
             }
             None => out.failed.push(gi),

@@ -41,11 +41,7 @@ fn data_net(shape: Shape, f: usize, s: usize, pool: Option<Op>) -> Network {
         Some(op) => layers.push(layer("pool", op, act(4, 1.0))),
         None => layers[0].neuron = act(4, 1.0),
     }
-    layers.push(layer(
-        "head",
-        conv(8, 1, 1, Padding::Explicit([0, 0])),
-        act(4, 1.0),
-    ));
+    layers.push(layer("head", conv(8, 1, 1, Padding::Same), act(4, 1.0)));
     let mut net = network("rules", shape, layers, 1, |_, r| {
         r.random_range(-7..=7) as f32
     });
@@ -64,11 +60,7 @@ fn hrc_net(shape: Shape, k: usize, s: usize, pool: Option<Op>) -> Network {
         Some(op) => layers.push(layer("pool1", op, act(4, 1.0))),
         None => layers[0].neuron = act(4, 1.0),
     }
-    layers.push(layer(
-        "conv2",
-        conv(8, 1, 1, Padding::Explicit([0, 0])),
-        act(4, 1.0),
-    ));
+    layers.push(layer("conv2", conv(8, 1, 1, Padding::Same), act(4, 1.0)));
     let mut net = network("hrc-rules", shape, layers, 1, |i, r| {
         if i == 0 {
             r.random_range(-100..=100) as f32
@@ -395,13 +387,7 @@ fn every_inference_pays_the_pass_reloads() {
 /// -> `fcs` fully-connected layers of 16 units (weights far inside an FNP3's SRAM).
 fn fc_tail(convs: usize, fcs: usize) -> Network {
     let mut layers: Vec<_> = (0..convs)
-        .map(|i| {
-            layer(
-                &format!("c{i}"),
-                conv(64, 1, 1, Padding::Explicit([0, 0])),
-                act(4, 1.0),
-            )
-        })
+        .map(|i| layer(&format!("c{i}"), conv(64, 1, 1, Padding::Same), act(4, 1.0)))
         .collect();
     layers.extend((0..fcs).map(|i| layer(&format!("fc{i}"), linear(16), act(4, 1.0))));
     let mut net = network("fc-tail", Shape::new(64, 1, 1), layers, 1, |_, r| {
@@ -454,4 +440,350 @@ fn a_small_fully_connected_layer_falls_back_to_an_fnp2_when_no_fnp3_is_free() {
     let p = map_on(&fc_tail(0, 23), AkidaMode::Minimal);
     assert_eq!(p.resources.sequences, Some(2));
     assert_eq!(fc_roles(&p), (19, 4));
+}
+
+// ------------------------------------------------------------------ differential probe
+// Each case below is a mismatch class the differential probe found between neurochip and
+// akida 2.19.3's virtual AKD1000 (`model.map(AKD1000(), hw_only=True, mode=...)` on random
+// networks, the same network written as a neurochip model); the expected values are the
+// vendor's. The networks are written in the native format, as the probe wrote them.
+
+/// One layer of a probe network: (kind, filters or units, kernel, stride, padding, pool,
+/// weight bits, activation bits (0: none)). `pool` is "", "max2" (2x2, stride 2) or "gap".
+type ProbeLayer<'a> = (&'a str, usize, usize, usize, &'a str, &'a str, u32, u32);
+
+/// A model in the native format: InputData of `bits` bits (or the HRC for `hrc`) of shape
+/// `[c, h, w]`, then `layers`, a flatten ahead of the first fully-connected one.
+fn probe_toml(c: usize, h: usize, w: usize, bits: u32, hrc: bool, layers: &[ProbeLayer]) -> String {
+    let kind = if hrc { "convolutional" } else { "data" };
+    let mut t = format!(
+        "schema_version = 1\nname = \"probe\"\n[input]\nshape = [{c}, {h}, {w}]\nbits = {bits}\ntype = \"{kind}\"\n[weights]\nseed = 1\n"
+    );
+    let neuron = |a: u32| {
+        if a == 0 {
+            String::new()
+        } else {
+            format!("neuron = {{ kind = \"akida\", act_bits = {a}, act_step = 1.0 }}\n")
+        }
+    };
+    let mut flat = false;
+    for (i, &(k, f, ks, s, pad, pool, wb, a)) in layers.iter().enumerate() {
+        let name = format!("l{i}");
+        if k == "fc" {
+            if !flat {
+                t += "[[layer]]\nname = \"flatten\"\nkind = \"flatten\"\n";
+                flat = true;
+            }
+            t += &format!(
+                "[[layer]]\nname = \"{name}\"\nkind = \"linear\"\nout_features = {f}\nquant = {{ weight_bits = {wb} }}\n{}",
+                neuron(a)
+            );
+            continue;
+        }
+        let kind = if k == "sep" {
+            "separable_conv2d"
+        } else {
+            "conv2d"
+        };
+        let own = if pool.is_empty() {
+            neuron(a)
+        } else {
+            String::new()
+        };
+        t += &format!(
+            "[[layer]]\nname = \"{name}\"\nkind = \"{kind}\"\nout_channels = {f}\nkernel = {ks}\nstride = {s}\npadding = \"{pad}\"\nquant = {{ weight_bits = {wb} }}\n{own}"
+        );
+        match pool {
+            "max2" => {
+                t += &format!(
+                    "[[layer]]\nname = \"{name}_pool\"\nkind = \"max_pool\"\nsize = 2\nstride = 2\npadding = \"{pad}\"\n{}",
+                    neuron(a)
+                )
+            }
+            "max1" => {
+                t += &format!(
+                    "[[layer]]\nname = \"{name}_pool\"\nkind = \"max_pool\"\nsize = 1\nstride = 1\npadding = \"{pad}\"\n{}",
+                    neuron(a)
+                )
+            }
+            "gap" => {
+                t += &format!(
+                    "[[layer]]\nname = \"{name}_pool\"\nkind = \"global_avg_pool\"\n{}",
+                    neuron(a)
+                )
+            }
+            _ => {}
+        }
+    }
+    t
+}
+
+fn probe(
+    tag: &str,
+    (c, h, w, bits, hrc): (usize, usize, usize, u32, bool),
+    layers: &[ProbeLayer],
+    mode: AkidaMode,
+) -> Placement {
+    let d = crate::common::tempdir(&format!("akprobe-{tag}"));
+    let path = crate::common::write(&d, "m.toml", &probe_toml(c, h, w, bits, hrc, layers));
+    let net = neurochip::model::load(&path).unwrap();
+    map_on(&net, mode)
+}
+
+fn nps_of(p: &Placement, layer: &str) -> usize {
+    p.layers
+        .iter()
+        .find(|l| l.name == layer)
+        .unwrap_or_else(|| panic!("no {layer}"))
+        .cores
+        .len()
+}
+
+fn role_of(p: &Placement, layer: &str) -> String {
+    let l = p.layers.iter().find(|l| l.name == layer).unwrap();
+    l.np_types.first().cloned().unwrap_or_default()
+}
+
+#[test]
+fn one_input_channel_needs_an_even_number_of_filter_groups_per_np() {
+    // Vendor, InputData 16x16x1 at 4 bits -> Conv2D 1x1, F filters: Minimal (one NP)
+    // refuses 17, 24, 33, 40, 56 and 100 filters ("With one input channel, the number of
+    // neurons per NP / 8 must be even") and maps 16, 25, 32, 48, 64 and 128; AllNps maps F
+    // on the NPs below (17 never maps).
+    let one = |f: usize, k: usize, kind: &str, c: usize, mode| {
+        probe(
+            &format!("c1-{f}-{k}-{kind}-{c}"),
+            (c, 16, 16, 4, false),
+            &[(kind, f, k, 1, "same", "", 4, 4)],
+            mode,
+        )
+    };
+    for (f, ok) in [
+        (16, true),
+        (17, false),
+        (24, false),
+        (25, true),
+        (32, true),
+        (33, false),
+        (40, false),
+        (48, true),
+        (56, false),
+        (64, true),
+        (100, false),
+        (128, true),
+    ] {
+        let p = one(f, 1, "conv", 1, AkidaMode::Minimal);
+        assert_eq!(p.ok, ok, "{f}: {:?}", p.violations);
+        if ok {
+            assert_eq!(nps_of(&p, "l0"), 1, "{f}");
+        } else {
+            assert_eq!(constraints(&p), ["one_channel_filters"], "{f}");
+        }
+    }
+    for (f, k, nps) in [
+        (8, 1, 8),
+        (9, 1, 9),
+        (16, 1, 16),
+        (24, 1, 2),
+        (25, 1, 2),
+        (32, 1, 3),
+        (40, 1, 4),
+        (48, 1, 1),
+        (56, 1, 4),
+        (64, 1, 2),
+        (100, 1, 10),
+        (128, 1, 4),
+        (24, 3, 2),
+        (32, 3, 3),
+        (40, 3, 4),
+    ] {
+        let p = one(f, k, "conv", 1, AkidaMode::AllNps);
+        assert!(p.ok, "{f} {k}x{k}: {:?}", p.violations);
+        assert_eq!(nps_of(&p, "l0"), nps, "{f} {k}x{k}");
+    }
+    let p = one(17, 1, "conv", 1, AkidaMode::AllNps);
+    assert!(constraints(&p).contains(&"one_channel_filters".to_string()));
+    // Separable layers and two input channels: 24 and 40 filters take one NP each (AllNps).
+    for (kind, c) in [("sep", 1), ("conv", 2)] {
+        for f in [24, 40] {
+            let p = one(f, 3, kind, c, AkidaMode::AllNps);
+            assert!(p.ok, "{kind} {c}: {:?}", p.violations);
+            assert_eq!(
+                nps_of(&p, "l0"),
+                f,
+                "{kind} over {c} channel(s), {f} filters"
+            );
+        }
+    }
+}
+
+#[test]
+fn separable_weights_are_two_or_four_bits() {
+    // Vendor: "Separable CNP weights bitwidth must be 2 or 4" for 1-bit weights; a plain
+    // convolution takes 1-bit weights.
+    for (kind, wb, ok) in [
+        ("sep", 1, false),
+        ("sep", 2, true),
+        ("sep", 4, true),
+        ("conv", 1, true),
+    ] {
+        let p = probe(
+            &format!("sepbits-{kind}-{wb}"),
+            (8, 8, 8, 4, false),
+            &[(kind, 16, 3, 1, "same", "", wb, 4)],
+            AkidaMode::Minimal,
+        );
+        assert_eq!(p.ok, ok, "{kind} {wb}: {:?}", p.violations);
+        if !ok {
+            assert_eq!(constraints(&p), ["weight_bits"]);
+        }
+    }
+}
+
+#[test]
+fn global_average_pooling_needs_a_convolution_output_three_wide() {
+    // Vendor, InputData (8 channels) -> conv or separable 3x3 + global average pooling ->
+    // FC 4: "When using Global Average Pooling, the output of the convolution must have at
+    // least 3 rows" refuses outputs (h x w) 8x2, 3x2 and 5x1; 2x8, 2x3, 1x5, 3x3 map.
+    for kind in ["conv", "sep"] {
+        for (h, w, ok) in [
+            (8, 2, false),
+            (3, 2, false),
+            (5, 1, false),
+            (2, 8, true),
+            (2, 3, true),
+            (1, 5, true),
+            (3, 3, true),
+        ] {
+            let p = probe(
+                &format!("gap-{kind}-{h}-{w}"),
+                (8, h, w, 4, false),
+                &[
+                    (kind, 16, 3, 1, "same", "gap", 4, 4),
+                    ("fc", 4, 0, 0, "", "", 4, 0),
+                ],
+                AkidaMode::Minimal,
+            );
+            assert_eq!(p.ok, ok, "{kind} {h}x{w}: {:?}", p.violations);
+            if !ok {
+                assert_eq!(constraints(&p), ["gap_input_width"], "{kind} {h}x{w}");
+            }
+        }
+    }
+}
+
+#[test]
+fn cnp_padding_valid_is_refused_even_for_a_1x1_kernel() {
+    // Vendor: "Only padding same is supported" for Padding.Valid at 1x1 and 3x3.
+    for k in [1, 3] {
+        for (pad, ok) in [("valid", false), ("same", true)] {
+            let p = probe(
+                &format!("pad-{k}-{pad}"),
+                (8, 8, 8, 4, false),
+                &[("conv", 16, k, 1, pad, "", 4, 4)],
+                AkidaMode::Minimal,
+            );
+            assert_eq!(p.ok, ok, "{k}x{k} {pad}: {:?}", p.violations);
+        }
+    }
+}
+
+#[test]
+fn input_data_feeds_a_fully_connected_layer_directly() {
+    // Vendor: InputData 40x6x8 of 4 bits -> FullyConnected 64 maps (on an FNP2: 1920 inputs
+    // x 64 units at 4 bits do not fit an FNP3), then FC 10 on an FNP3. A flatten ahead of
+    // the first FC is not an activation of 32 bits.
+    let p = probe(
+        "data-fc",
+        (8, 40, 6, 4, false),
+        &[
+            ("fc", 64, 0, 0, "", "", 4, 2),
+            ("fc", 10, 0, 0, "", "", 4, 4),
+        ],
+        AkidaMode::Minimal,
+    );
+    assert!(p.ok, "{:?}", p.violations);
+    assert_eq!(
+        (role_of(&p, "l0"), role_of(&p, "l1")),
+        ("fnp2".into(), "fnp3".into())
+    );
+    // 8-bit InputData is still too wide for an FNP.
+    let p = probe(
+        "data8-fc",
+        (8, 40, 6, 8, false),
+        &[("fc", 64, 0, 0, "", "", 4, 2)],
+        AkidaMode::Minimal,
+    );
+    assert!(constraints(&p).contains(&"fnp_input_bits".to_string()));
+}
+
+#[test]
+fn hrc_max_pool_width_is_the_pools_own_output() {
+    // Vendor: 16x43 (1 channel) -> InputConvolutional 3x3 stride 3 valid + a 1x1 max pool
+    // (output 5x14) -> FullyConnected 1 maps; the flatten folded after the pool is 1 wide
+    // but is not the pool's output.
+    let p = probe(
+        "hrc-pool-flat",
+        (1, 16, 43, 8, true),
+        &[
+            ("conv", 16, 3, 3, "valid", "max1", 8, 4),
+            ("fc", 1, 0, 0, "", "", 1, 2),
+        ],
+        AkidaMode::Minimal,
+    );
+    assert!(p.ok, "{:?}", p.violations);
+}
+
+#[test]
+fn fully_connected_inputs_take_blocks_of_32() {
+    // Vendor (`mem_info.weight_size` of FullyConnected layers, 4-bit weights): a unit takes
+    // 40 B from 1 to 32 inputs, 64 B at 33..64; at 2 inputs 1025 units stay on an FNP3 and
+    // 1100 go to an FNP2; at 64 inputs 512 units fit an FNP3 and 1000 do not.
+    for (n_in, units, role) in [
+        (2, 1025, "fnp3"),
+        (2, 1100, "fnp2"),
+        (8, 1100, "fnp2"),
+        (64, 512, "fnp3"),
+        (64, 1000, "fnp2"),
+    ] {
+        let p = probe(
+            &format!("fc-{n_in}-{units}"),
+            (n_in, 1, 1, 4, false),
+            &[("fc", units, 0, 0, "", "", 4, 4)],
+            AkidaMode::Minimal,
+        );
+        assert!(p.ok, "{n_in} x {units}: {:?}", p.violations);
+        assert_eq!(role_of(&p, "l0"), role, "{n_in} inputs x {units} units");
+    }
+    use neurochip::map::akida::fnp3_bytes;
+    assert_eq!(fnp3_bytes(1, 64, 4), fnp3_bytes(32, 64, 4));
+    assert!(fnp3_bytes(33, 64, 4) > fnp3_bytes(32, 64, 4));
+}
+
+#[test]
+fn spatial_parts_take_an_even_number_of_rows() {
+    // Vendor, InputData at 4 bits -> Conv2D, Minimal (spatial partitions of the mapped
+    // layer): 64 channels x 100 columns, 1x1: at most 12 rows a part (38 rows: 4 NPs, 62: 6,
+    // 110: 10, 134: 12, 158: 14; 26 rows: 2 NPs of 50 columns). 128 x 110 x 85 at 3x3
+    // with 24 filters: 20 NPs (10 x 2).
+    for (c, h, w, k, bits, f, nps) in [
+        (64, 38, 100, 1, 4, 8, 4),
+        (64, 62, 100, 1, 4, 8, 6),
+        (64, 110, 100, 1, 4, 8, 10),
+        (64, 134, 100, 1, 4, 8, 12),
+        (64, 158, 100, 1, 4, 8, 14),
+        (64, 26, 100, 1, 4, 8, 2),
+        (128, 110, 85, 3, 4, 24, 20),
+        (64, 100, 100, 3, 4, 8, 10),
+        (256, 100, 100, 3, 4, 8, 40),
+    ] {
+        let p = probe(
+            &format!("sp-{c}-{h}-{w}-{k}"),
+            (c, h, w, bits, false),
+            &[("conv", f, k, 1, "same", "", 4, 4)],
+            AkidaMode::Minimal,
+        );
+        assert!(p.ok, "{c}x{h}x{w}: {:?}", p.violations);
+        assert_eq!(nps_of(&p, "l0"), nps, "{c} x {h} x {w}, {k}x{k}");
+    }
 }
