@@ -1196,12 +1196,37 @@ fn take(a: &Akida, free: &mut [bool], role: NpType, n: usize) -> Option<Vec<usiz
 /// (which take FNP3-capable slots before the FNP2 ones) 20 such layers take 17 and 16 FNP3s
 /// and 3 and 4 FNP2s; VWW's classifier in AllNps lands on an FNP2 once the CNPs hold every
 /// FNP3 slot. An FNP2 layer never moves onto an FNP3 (its weights do not fit there).
-fn take_role(a: &Akida, free: &mut [bool], role: NpType, n: usize) -> Option<(Vec<usize>, NpType)> {
+///
+/// `fnp2_used` bars the NPs that already served as an FNP2 earlier in the sequence from that
+/// role: a multi-pass chip reuses its NPs pass after pass, but not its FNP2 (see
+/// [`allocate`]).
+fn take_role(
+    a: &Akida,
+    free: &mut [bool],
+    role: NpType,
+    n: usize,
+    fnp2_used: &[bool],
+) -> Option<(Vec<usize>, NpType)> {
+    let take_fnp2 = |free: &mut [bool]| {
+        let mut open: Vec<bool> = free
+            .iter()
+            .zip(fnp2_used)
+            .map(|(&f, &used)| f && !used)
+            .collect();
+        let ids = take(a, &mut open, NpType::Fnp2, n)?;
+        for &i in &ids {
+            free[i] = false;
+        }
+        Some((ids, NpType::Fnp2))
+    };
+    if role == NpType::Fnp2 {
+        return take_fnp2(free);
+    }
     if let Some(ids) = take(a, free, role, n) {
         return Some((ids, role));
     }
     if role == NpType::Fnp3 {
-        return take(a, free, NpType::Fnp2, n).map(|ids| (ids, NpType::Fnp2));
+        return take_fnp2(free);
     }
     None
 }
@@ -1209,7 +1234,12 @@ fn take_role(a: &Akida, free: &mut [bool], role: NpType, n: usize) -> Option<(Ve
 /// Packs the groups in order onto free NPs. A group that no longer fits starts a new pass
 /// of the same sequence on a multi-pass chip ([vde] AKD1500: 100 one-NP convolutions map
 /// `hw_only` as one sequence of passes of 32, 32, 32 and 4 layers), a new sequence
-/// otherwise ([vde] AKD1000: 78 + 22 in two sequences, refused `hw_only`).
+/// otherwise ([vde] AKD1000: 78 + 22 in two sequences, refused `hw_only`). The FNP2 is not
+/// reused by a later pass: a second FNP2 layer starts a new sequence ([vde] AKD1500, one
+/// FNP2: two large FullyConnected layers, or 40 convolutions then two, or one, 8 small ones
+/// and another, are refused `hw_only` "Not enough hardware components of type FNP2" and
+/// map as 2 sequences otherwise; one large FC after 40 convolutions takes the FNP2 in
+/// pass 2, and small ones past the 7 FNP3s take FNP3s in pass 2).
 fn allocate(a: &Akida, units: &[Unit], filter_cap: usize) -> Allocation {
     let mut out = Allocation {
         filter_cap,
@@ -1222,6 +1252,8 @@ fn allocate(a: &Akida, units: &[Unit], filter_cap: usize) -> Allocation {
     };
     let mut pass = 1;
     let mut free = vec![true; a.nps.len()];
+    let none = vec![false; a.nps.len()];
+    let mut fnp2_used = none.clone();
     for (gi, u) in units.iter().enumerate() {
         let (role, n) = match *u {
             Unit::Cnp {
@@ -1243,21 +1275,37 @@ fn allocate(a: &Akida, units: &[Unit], filter_cap: usize) -> Allocation {
             Unit::Fnp { on_chip: false, .. } => (NpType::Fnp2, 1),
             _ => continue,
         };
-        if let Some((ids, role)) = take_role(a, &mut free, role, n) {
+        let mark = |ids: &[usize], role: NpType, used: &mut [bool]| {
+            if role == NpType::Fnp2 {
+                ids.iter().for_each(|&i| used[i] = true);
+            }
+        };
+        if let Some((ids, role)) = take_role(a, &mut free, role, n, &fnp2_used) {
+            mark(&ids, role, &mut fnp2_used);
             out.nps += ids.len();
             out.placed[gi] = Some((out.sequences, ids, role, pass));
             continue;
         }
-        let mut fresh = vec![true; a.nps.len()];
-        match take_role(a, &mut fresh, role, n) {
-            Some((ids, role)) => {
+        if a.multi_pass {
+            let mut fresh = vec![true; a.nps.len()];
+            if let Some((ids, role)) = take_role(a, &mut fresh, role, n, &fnp2_used) {
+                mark(&ids, role, &mut fnp2_used);
                 out.passes += 1;
-                if a.multi_pass {
-                    pass += 1;
-                } else {
-                    out.sequences += 1;
-                    pass = 1;
-                }
+                pass += 1;
+                free = fresh;
+                out.nps += ids.len();
+                out.placed[gi] = Some((out.sequences, ids, role, pass));
+                continue;
+            }
+        }
+        let mut fresh = vec![true; a.nps.len()];
+        match take_role(a, &mut fresh, role, n, &none) {
+            Some((ids, role)) => {
+                fnp2_used = none.clone();
+                mark(&ids, role, &mut fnp2_used);
+                out.passes += 1;
+                out.sequences += 1;
+                pass = 1;
                 free = fresh;
                 out.nps += ids.len();
                 out.placed[gi] = Some((out.sequences, ids, role, pass));

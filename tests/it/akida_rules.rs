@@ -787,3 +787,52 @@ fn spatial_parts_take_an_even_number_of_rows() {
         assert_eq!(nps_of(&p, "l0"), nps, "{c} x {h} x {w}, {k}x{k}");
     }
 }
+
+#[test]
+fn a_multi_pass_chip_does_not_reuse_its_fnp2_in_a_later_pass() {
+    // Vendor, AKD1500 (one FNP2), Minimal, InputData 1x1x64 at 4 bits: two FullyConnected
+    // layers of 2000 units (FNP2 each) are refused with hw_only=True ("Not enough hardware
+    // components of type FNP2") and map as 2 sequences otherwise; 40 1x1 convolutions of 64
+    // filters then one such layer map as one sequence of 2 passes (the FC on the FNP2 in
+    // pass 2), then two as 2 sequences; one large FC, 9 small ones (16 units): one sequence,
+    // 2 passes (7 FNP3s, then 2 FNP3s in pass 2).
+    let d = crate::common::tempdir("akprobe-fnp2-passes");
+    let model = |tag: &str, convs: usize, fcs: &[usize], input: [usize; 3]| {
+        let mut layers: Vec<ProbeLayer> = (0..convs)
+            .map(|_| ("conv", 64, 1, 1, "same", "", 4, 4))
+            .collect();
+        layers.extend(fcs.iter().map(|&u| ("fc", u, 0, 0, "", "", 4, 4)));
+        let [c, h, w] = input;
+        let path = crate::common::write(
+            &d,
+            &format!("{tag}.toml"),
+            &probe_toml(c, h, w, 4, false, &layers),
+        );
+        map_chip("akd1500", &neurochip::model::load(&path).unwrap())
+    };
+    let seq_pass = |p: &Placement, l: &str| {
+        let l = p.layers.iter().find(|x| x.name == l).unwrap();
+        (l.sequence, l.pass)
+    };
+    let p = model("two", 0, &[2000, 2000], [64, 1, 1]);
+    assert_eq!(p.resources.sequences, Some(2));
+    assert_eq!(seq_pass(&p, "l1"), (Some(2), Some(1)));
+    let p = model("convs-one", 40, &[2000], [64, 4, 4]);
+    assert_eq!(p.resources.sequences, Some(1));
+    assert_eq!(seq_pass(&p, "l40"), (Some(1), Some(2)));
+    assert_eq!(role_of(&p, "l40"), "fnp2");
+    let p = model("convs-two", 40, &[2000, 2000], [64, 4, 4]);
+    assert_eq!(p.resources.sequences, Some(2));
+    assert_eq!(seq_pass(&p, "l41"), (Some(2), Some(1)));
+    let mut fcs = vec![2000];
+    fcs.extend([16; 9]);
+    let p = model("small", 0, &fcs, [64, 1, 1]);
+    assert_eq!(p.resources.sequences, Some(1));
+    assert_eq!(seq_pass(&p, "l8"), (Some(1), Some(2)));
+    assert_eq!(role_of(&p, "l8"), "fnp3");
+    fcs.truncate(9);
+    fcs.push(2000);
+    let p = model("small-two", 0, &fcs, [64, 1, 1]);
+    assert_eq!(p.resources.sequences, Some(2));
+    assert_eq!(seq_pass(&p, "l9"), (Some(2), Some(1)));
+}
