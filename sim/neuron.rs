@@ -10,7 +10,7 @@
 //! This module knows nothing of timing.
 
 use crate::chip::{ChipSpec, Family};
-use crate::model::{Network, Neuron, Op, PoolKind, Shape};
+use crate::model::{Network, Neuron, Op, Padding, PoolKind, Shape};
 
 pub mod akida;
 pub mod dynapcnn;
@@ -382,6 +382,26 @@ impl HwNet {
                     post_shape = l.out_shape;
                 }
                 if let Op::Pool(p) = &l.op {
+                    // Consecutive sum / average poolings on a DynapCNN layer's output are one
+                    // pooling of the product size (sinabs 3.1.3 `consolidate_dest_pooling`;
+                    // floor(floor(n / a) / b) = floor(n / ab), and the windows tile).
+                    if let (Some(prev), Arith::Dynapcnn, PoolKind::Sum | PoolKind::Avg) =
+                        (pool.as_mut(), arith, p.kind)
+                    {
+                        let unpadded = matches!(p.padding, Padding::Explicit([0, 0]));
+                        let prev: &mut HwPool = prev;
+                        if p.stride == p.kernel
+                            && prev.stride == prev.kernel
+                            && unpadded
+                            && prev.pad == [0, 0]
+                        {
+                            prev.kernel =
+                                [prev.kernel[0] * p.kernel[0], prev.kernel[1] * p.kernel[1]];
+                            prev.stride = prev.kernel;
+                            post_shape = l.out_shape;
+                            continue;
+                        }
+                    }
                     if pool.is_some() {
                         return Err(unsupported(&l.name, "two poolings in one hardware layer"));
                     }
@@ -464,18 +484,17 @@ impl HwNet {
                     // sinabs turns AvgPool into SumPool and scales the next layer's weights.
                     let mut factor = None;
                     for &g in &inputs {
-                        let k = match &net.layers[groups[g][1..]
+                        // The product over every average pooling on the input's path
+                        // (sinabs 3.1.3 multiplies the factors of consecutive poolings).
+                        let k = groups[g][1..]
                             .iter()
-                            .copied()
-                            .find(|&m| matches!(net.layers[m].op, Op::Pool(_)))
-                            .unwrap_or(groups[g][0])]
-                        .op
-                        {
-                            Op::Pool(p) if p.kind == PoolKind::Avg => {
-                                1.0 / (p.kernel[0] * p.kernel[1]) as f32
-                            }
-                            _ => 1.0,
-                        };
+                            .filter_map(|&m| match &net.layers[m].op {
+                                Op::Pool(p) if p.kind == PoolKind::Avg => {
+                                    Some(1.0 / (p.kernel[0] * p.kernel[1]) as f64)
+                                }
+                                _ => None,
+                            })
+                            .fold(1.0f64, |a, b| a * b) as f32;
                         if factor.is_some_and(|fa| fa != k) {
                             return Err(unsupported(&name, "summed inputs are pooled differently"));
                         }

@@ -11,7 +11,7 @@ use super::{
     ceil_log2, check_support, check_weight_bits, skeleton, Group, InputSource, Placement, Violation,
 };
 use crate::chip::{ChipSpec, Dynapcnn};
-use crate::model::{Network, Op};
+use crate::model::{Network, Op, PoolKind};
 
 /// A weight layer seen as the convolution a DynapCNN core runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -108,6 +108,9 @@ pub fn map(
     p.input_source = Some(source);
     let mut v = Vec::new();
     check_support(chip, net, groups, &mut v);
+    if source == InputSource::Dvs {
+        dvs_pooling(d, net, groups, &mut v, &mut p.notes);
+    }
     // (group index, fitting cores) for every weight group, in network order.
     let mut candidates: Vec<(usize, Vec<usize>)> = Vec::new();
     for (gi, g) in groups.iter().enumerate() {
@@ -185,6 +188,43 @@ pub fn map(
         }
         candidates.push((gi, fits));
     }
+    // With a pooling layer in front of every weight layer (sinabs runs it on the DVS layer),
+    // no group reads the network input itself and `check_rules` never sees it: the input's
+    // limits are checked here, against the first layer (probed on sinabs 3.1.3: a 3-channel
+    // DVS input behind a SumPool2d is still refused, "max feature dimension of 2").
+    if !groups
+        .iter()
+        .any(|g| g.inputs.is_empty() && g.weight_layer(net).is_some())
+    {
+        if let Some(first) = groups.first() {
+            let name = first.name(net);
+            let s = net.input;
+            if s.h > d.max_input_hw[0] || s.w > d.max_input_hw[1] {
+                v.push(Violation::new(
+                    "input_size",
+                    Some(name),
+                    Some(s.h.max(s.w) as f64),
+                    Some(d.max_input_hw[0].min(d.max_input_hw[1]) as f64),
+                    format!(
+                        "input {}x{} exceeds the chip's {}x{} input",
+                        s.h, s.w, d.max_input_hw[0], d.max_input_hw[1]
+                    ),
+                ));
+            }
+            if source == InputSource::Dvs && s.c > d.max_input_channels {
+                v.push(Violation::new(
+                    "input_channels",
+                    Some(name),
+                    Some(s.c as f64),
+                    Some(d.max_input_channels as f64),
+                    format!(
+                        "input has {} channels; the chip's DVS gives at most {} (polarities)",
+                        s.c, d.max_input_channels
+                    ),
+                ));
+            }
+        }
+    }
     if candidates.len() > d.cores.len() {
         v.push(Violation::new(
             "cores",
@@ -222,6 +262,82 @@ pub fn map(
     p.resources.cores = p.layers.iter().filter(|l| !l.cores.is_empty()).count();
     p.violations = v;
     p
+}
+
+/// With the DVS as input, one sum / average pooling in front of the first weight layer runs
+/// on the DVS layer, not on a core (probed on sinabs 3.1.3: `DVS -> SumPool2d(2) -> Conv2d ->
+/// IAFSqueeze` with `dvs_input=True` is accepted, the pooling merged into `DVSLayer.pool`,
+/// also a non-square (2, 1); from the host the same network is refused, "Pooling layers have
+/// to be preceded by a spiking layer", and so are two poolings in front of the first layer
+/// even from the DVS, "Pooling layers {0} could not be assigned to a DynapCNN layer"). Drops
+/// the `unsupported_layer` that [`check_support`] gave such a group and checks the DVS
+/// layer's pooling instead.
+fn dvs_pooling(
+    d: &Dynapcnn,
+    net: &Network,
+    groups: &[Group],
+    v: &mut Vec<Violation>,
+    notes: &mut Vec<String>,
+) {
+    for g in groups {
+        let on_dvs = g.inputs.is_empty()
+            && g.layers.len() == 1
+            && g.weight_layer(net).is_none()
+            && g.layers
+                .iter()
+                .all(|&i| matches!(&net.layers[i].op, Op::Pool(p) if p.kind != PoolKind::Max));
+        if !on_dvs {
+            continue;
+        }
+        let name = g.name(net);
+        v.retain(|x| !(x.constraint == "unsupported_layer" && x.layer.as_deref() == Some(name)));
+        let mut product = [1usize, 1];
+        for &i in &g.layers {
+            let Op::Pool(pool) = &net.layers[i].op else {
+                continue;
+            };
+            let pname = &net.layers[i].name;
+            product[0] *= pool.kernel[0];
+            product[1] *= pool.kernel[1];
+            // sinabs `extract_pooling_from_module`: "Stride length ... should be the same
+            // as pooling kernel size".
+            if pool.stride != pool.kernel {
+                v.push(Violation::new(
+                    "pool_stride",
+                    Some(name),
+                    None,
+                    None,
+                    format!(
+                        "pooling `{pname}` has stride {:?} != size {:?}",
+                        pool.stride, pool.kernel
+                    ),
+                ));
+            }
+        }
+        // The DVS layer pools x and y separately (samna `DVSLayerConfig.pooling.{x, y}`), so
+        // it need not be square. ASSUMPTION: each axis takes the cores' documented sizes
+        // (`pool_sizes`); no limit for the DVS layer itself is published, and sinabs checks
+        // none.
+        for s in product {
+            if !d.pool_sizes.contains(&s) {
+                v.push(Violation::new(
+                    "pool_size",
+                    Some(name),
+                    Some(s as f64),
+                    None,
+                    format!(
+                        "DVS-layer pooling `{name}` {}x{} has a side not in {:?}",
+                        product[0], product[1], d.pool_sizes
+                    ),
+                ));
+                break;
+            }
+        }
+        notes.push(format!(
+            "pooling `{name}` ({}x{}) runs on the DVS layer, in front of the first core",
+            product[0], product[1]
+        ));
+    }
 }
 
 fn check_rules(
@@ -346,30 +462,18 @@ fn check_rules(
             ),
         );
     }
+    // Consecutive poolings on a layer's output are one pooling on the chip, of the product
+    // size per axis (probed on sinabs 3.1.3: `consolidate_dest_pooling` multiplies them, so
+    // 2 then 2 is a 4x4 pooling and 2x1 then 1x2 a square 2x2); the square and size rules
+    // apply to that product, stride == size to each pooling layer.
+    let mut pool_names: Vec<&str> = Vec::new();
+    let mut product = [1usize, 1];
     for &m in &g.layers[1..] {
         if let Op::Pool(pool) = &net.layers[m].op {
             let pname = &net.layers[m].name;
-            if pool.kernel[0] != pool.kernel[1] {
-                push(
-                    "square_pool",
-                    None,
-                    None,
-                    format!(
-                        "pooling `{pname}` {}x{} is not square",
-                        pool.kernel[0], pool.kernel[1]
-                    ),
-                );
-            } else if !d.pool_sizes.contains(&pool.kernel[0]) {
-                push(
-                    "pool_size",
-                    Some(pool.kernel[0] as f64),
-                    None,
-                    format!(
-                        "pooling `{pname}` size {} is not one of {:?}",
-                        pool.kernel[0], d.pool_sizes
-                    ),
-                );
-            }
+            pool_names.push(pname);
+            product[0] *= pool.kernel[0];
+            product[1] *= pool.kernel[1];
             if pool.stride != pool.kernel {
                 push(
                     "pool_stride",
@@ -381,6 +485,34 @@ fn check_rules(
                     ),
                 );
             }
+        }
+    }
+    if !pool_names.is_empty() {
+        let what = if pool_names.len() == 1 {
+            format!("pooling `{}`", pool_names[0])
+        } else {
+            format!(
+                "poolings `{}` (consecutive poolings are merged into one)",
+                pool_names.join("`, `")
+            )
+        };
+        if product[0] != product[1] {
+            push(
+                "square_pool",
+                None,
+                None,
+                format!("{what} {}x{} is not square", product[0], product[1]),
+            );
+        } else if !d.pool_sizes.contains(&product[0]) {
+            push(
+                "pool_size",
+                Some(product[0] as f64),
+                None,
+                format!(
+                    "{what} size {} is not one of {:?}",
+                    product[0], d.pool_sizes
+                ),
+            );
         }
     }
     if g.outputs.len() > d.max_destinations {

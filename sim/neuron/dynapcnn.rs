@@ -16,14 +16,20 @@ const STATE_MIN: i32 = -(1 << (STATE_BITS - 1));
 ///
 /// Computed in `f32` as torch does, so that rounding agrees with sinabs bit for bit. All-zero
 /// values give an infinite scale (they never limit the layer's scale).
+///
+/// sinabs writes `abs(max_val_disc / max_val_obj)`, a Python number divided by a 0-d tensor:
+/// torch's `Tensor.__rtruediv__` computes that as `reciprocal(tensor) * number`, two f32
+/// roundings, not one division. The two differ by an ulp for about one weight in five
+/// (probed on sinabs 3.1.3 / torch: max |w| = 0.024999989 gives 5080.0024, not 5080.0020),
+/// and where a weight times the scale lies within an ulp of a half, the integer differs.
 pub fn discretization_scale(min: f32, max: f32, bits: u32) -> f32 {
     let max_disc = ((1i64 << (bits - 1)) - 1) as f32;
     let min_disc = -((1i64 << (bits - 1)) as f32);
     let ratio = (min_disc / max_disc).abs();
     if min.abs() <= max.abs() * ratio {
-        (max_disc / max).abs()
+        ((1.0 / max) * max_disc).abs()
     } else {
-        (min_disc / min).abs()
+        ((1.0 / min) * min_disc).abs()
     }
 }
 

@@ -8,6 +8,7 @@ mod akida_zoo;
 mod bad_input;
 mod chip_rule;
 mod common;
+mod dynapcnn_rules;
 mod engine;
 mod loihi2;
 mod map_golden;
