@@ -557,7 +557,15 @@ impl HwNet {
                     } else {
                         round_all(&wt.data)?
                     };
-                    loihi::encode_weights(&mut w, bits).map_err(|r| unsupported(&name, r))?;
+                    // Dense clips and truncates by sign mode; Lava's fixed-point Conv uses
+                    // its kernel as given (probed on Lava 0.10.0: an odd 8-bit weight that
+                    // Dense would make even reaches the LIF unchanged).
+                    if matches!(synapses, Synapses::Conv { .. }) {
+                        loihi::check_conv_weights(&w, wl.synapse_count() / f)
+                    } else {
+                        loihi::encode_weights(&mut w, bits).map(|_| ())
+                    }
+                    .map_err(|r| unsupported(&name, r))?;
                     let p = loihi::LifParams::new(du, dv, vth, bias_mant, bias_exp, exp)
                         .map_err(|r| unsupported(&name, r))?;
                     (w, vec![0; f], HwNeuron::Lif(p))

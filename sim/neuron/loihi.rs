@@ -343,6 +343,40 @@ pub fn encode_weights(w: &mut [i32], num_weight_bits: u32) -> Result<SignMode, S
     Ok(mode)
 }
 
+/// The largest weight magnitude a Loihi synapse holds: 8 bits of mantissa and a sign, as
+/// Lava's Dense clips mixed-sign weights to `[-256, 255]`.
+const CONV_W_MIN: i32 = -256;
+const CONV_W_MAX: i32 = 255;
+
+/// Lava's fixed-point Conv kernel, probed on Lava 0.10.0 (`PyConvModelFixed`,
+/// `lava/proc/conv/models.py`): unlike Dense, it neither clips by sign mode nor drops the
+/// low bits that `num_weight_bits` cannot hold; the kernel is used as given (an odd weight
+/// stays odd), so this only checks it. `w` holds `w.len() / fan_in` output channels of
+/// `fan_in` weights each.
+///
+/// Refused, with the reason: a weight outside `[-256, 255]` (Lava would use it as given, a
+/// Loihi synapse cannot hold it), and a kernel one of whose sums can reach `2^23` in
+/// magnitude: Lava's Conv wraps its accumulator to 24 bits (`signed_clamp(x, bits=24)`),
+/// which the engine does not model.
+pub fn check_conv_weights(w: &[i32], fan_in: usize) -> Result<(), String> {
+    if let Some(&x) = w.iter().find(|&&x| !(CONV_W_MIN..=CONV_W_MAX).contains(&x)) {
+        return Err(format!(
+            "convolution weight {x} outside [{CONV_W_MIN}, {CONV_W_MAX}] (Lava's Conv uses \
+             weights as given, a Loihi synapse holds 8 bits and a sign)"
+        ));
+    }
+    for (o, row) in w.chunks(fan_in.max(1)).enumerate() {
+        let worst: i64 = row.iter().map(|&x| i64::from(x).abs()).sum();
+        if worst >= MAX_UV {
+            return Err(format!(
+                "output channel {o}'s kernel sums up to {worst} in magnitude, beyond the \
+                 24-bit accumulator that Lava's Conv wraps (not modelled)"
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// Applies the Dense weight exponent to an accumulated activation (arithmetic shift).
 #[inline]
 pub fn weight_exp_shift(a: i64, exp: i32) -> i64 {
@@ -531,6 +565,23 @@ mod tests {
         // shift 2: -3 >> 2 = -1 -> -4; clip -255 >> 2 = -64 -> -256
         assert_eq!(w, vec![-4, -256]);
         assert!(encode_weights(&mut [1, -1], 10).is_err());
+    }
+
+    #[test]
+    fn conv_weights_are_checked_not_encoded() {
+        // Odd and extreme values pass untouched (Lava's Conv does not truncate).
+        assert!(check_conv_weights(&[3, -3, 255, -256, 1], 5).is_ok());
+        assert!(check_conv_weights(&[256], 1).unwrap_err().contains("256"));
+        assert!(check_conv_weights(&[-257], 1).is_err());
+        // One channel of 2^15 weights of 255 sums to 8,355,840 < 2^23; 256 more pass it.
+        let w = vec![255; 1 << 15];
+        assert!(check_conv_weights(&w, 1 << 15).is_ok());
+        let mut w2 = w.clone();
+        w2.extend([255; 256]);
+        let e = check_conv_weights(&w2, w2.len()).unwrap_err();
+        assert!(e.contains("24-bit"), "{e}");
+        // The same weights split into two channels fit.
+        assert!(check_conv_weights(&w2, w2.len() / 2).is_ok());
     }
 
     #[test]

@@ -865,8 +865,13 @@ impl LoihiTrainer {
                 m = transpose(&m, st.input.len(), st.output.len());
             }
             // The engine's encoding (a no-op on these even mantissas, applied so that the
-            // integer network is what the engine runs whatever it does).
-            lava::encode_weights(&mut m, st.bits).map_err(|r| TrainError::Unsupported {
+            // integer network is what the engine runs whatever it does): Dense's sign-mode
+            // clip and truncation, a Conv kernel as given (Lava 0.10.0's fixed-point Conv).
+            match st.kind {
+                Kind::Linear => lava::encode_weights(&mut m, st.bits).map(|_| ()),
+                Kind::Conv(_) => lava::check_conv_weights(&m, m.len() / st.output.c.max(1)),
+            }
+            .map_err(|r| TrainError::Unsupported {
                 layer: st.name.clone(),
                 reason: r,
             })?;

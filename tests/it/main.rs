@@ -9,6 +9,7 @@ mod bad_input;
 mod chip_rule;
 mod common;
 mod engine;
+mod lava_probe;
 mod loihi2;
 mod map_golden;
 mod map_props;
