@@ -323,7 +323,11 @@ pub fn sign_mode(w: &[i32]) -> SignMode {
 }
 
 /// Lava's Dense weight encoding: clip by sign mode, then drop the low bits that
-/// `num_weight_bits` cannot hold: `shift = 8 - bits + mixed`, `W = (W >> shift) << shift`.
+/// `num_weight_bits` cannot hold: `shift = 8 - bits + mixed`, `W = (W >> shift) << shift`,
+/// an all-negative (inhibitory) matrix by its magnitudes, `W = -((-W >> shift) << shift)`
+/// (rounding toward zero where the mixed mode's shift rounds toward minus infinity:
+/// `truncate_weights` negates inhibitory weights around the shift; probed on Lava 0.10.0,
+/// -200 at 4 bits is -192 there, not -208).
 pub fn encode_weights(w: &mut [i32], num_weight_bits: u32) -> Result<SignMode, String> {
     let mode = sign_mode(w);
     let (lo, hi, mixed) = match mode {
@@ -337,8 +341,14 @@ pub fn encode_weights(w: &mut [i32], num_weight_bits: u32) -> Result<SignMode, S
             "{num_weight_bits}-bit weights cannot be encoded ({mode:?} sign mode)"
         ));
     }
-    for x in w.iter_mut() {
-        *x = ((*x).clamp(lo, hi) >> shift) << shift;
+    if mode == SignMode::Inhibitory {
+        for x in w.iter_mut() {
+            *x = -((-(*x).clamp(lo, hi) >> shift) << shift);
+        }
+    } else {
+        for x in w.iter_mut() {
+            *x = ((*x).clamp(lo, hi) >> shift) << shift;
+        }
     }
     Ok(mode)
 }
@@ -562,8 +572,13 @@ mod tests {
         assert_eq!(w, vec![3, 255, 0]);
         let mut w = vec![-3, -300];
         assert_eq!(encode_weights(&mut w, 6).unwrap(), SignMode::Inhibitory);
-        // shift 2: -3 >> 2 = -1 -> -4; clip -255 >> 2 = -64 -> -256
-        assert_eq!(w, vec![-4, -256]);
+        // shift 2 on the magnitudes (Lava 0.10.0's truncate_weights): 3 >> 2 = 0 -> 0;
+        // clip to -255, 255 >> 2 = 63 -> -252.
+        assert_eq!(w, vec![0, -252]);
+        // Mixed keeps the arithmetic shift: -3 >> 2 = -1 -> -4 at 7 bits (shift 2).
+        let mut w = vec![-3, 5];
+        encode_weights(&mut w, 7).unwrap();
+        assert_eq!(w, vec![-4, 4]);
         assert!(encode_weights(&mut [1, -1], 10).is_err());
     }
 

@@ -145,3 +145,16 @@ fn lava_dense_limits_per_step() {
     let w0 = ints(&case["weights"]["l0.weight"]["data"]);
     assert!(w0.iter().any(|&w| w > 255) && w0.iter().any(|&w| w % 2 != 0));
 }
+
+/// Dense with fewer weight bits in each sign mode: inhibitory at 4 bits (under a positive
+/// bias), mixed at 5, excitatory at 3. Probed on Lava 0.10.0: an all-negative matrix is
+/// truncated by its magnitudes (`-200` at 4 bits is `-192`), where the engine shifted the
+/// negative values themselves (`-208`) until then.
+#[test]
+fn lava_dense_weight_bits_by_sign_mode_per_step() {
+    let (case, counts) = assert_matches_lava("dense_low_bits");
+    assert!(counts.iter().all(|&c| c > 5), "too quiet: {counts:?}");
+    // Inhibitory weights whose magnitude the 4-bit truncation changes (not multiples of 16).
+    let w0 = ints(&case["weights"]["l0.weight"]["data"]);
+    assert!(w0.iter().all(|&w| w <= 0) && w0.iter().any(|&w| w % 16 != 0));
+}
