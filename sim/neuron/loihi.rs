@@ -323,7 +323,11 @@ pub fn sign_mode(w: &[i32]) -> SignMode {
 }
 
 /// Lava's Dense weight encoding: clip by sign mode, then drop the low bits that
-/// `num_weight_bits` cannot hold: `shift = 8 - bits + mixed`, `W = (W >> shift) << shift`.
+/// `num_weight_bits` cannot hold: `shift = 8 - bits + mixed`, `W = (W >> shift) << shift`,
+/// an all-negative (inhibitory) matrix by its magnitudes, `W = -((-W >> shift) << shift)`
+/// (rounding toward zero where the mixed mode's shift rounds toward minus infinity:
+/// `truncate_weights` negates inhibitory weights around the shift; probed on Lava 0.10.0,
+/// -200 at 4 bits is -192 there, not -208).
 pub fn encode_weights(w: &mut [i32], num_weight_bits: u32) -> Result<SignMode, String> {
     let mode = sign_mode(w);
     let (lo, hi, mixed) = match mode {
@@ -337,10 +341,50 @@ pub fn encode_weights(w: &mut [i32], num_weight_bits: u32) -> Result<SignMode, S
             "{num_weight_bits}-bit weights cannot be encoded ({mode:?} sign mode)"
         ));
     }
-    for x in w.iter_mut() {
-        *x = ((*x).clamp(lo, hi) >> shift) << shift;
+    if mode == SignMode::Inhibitory {
+        for x in w.iter_mut() {
+            *x = -((-(*x).clamp(lo, hi) >> shift) << shift);
+        }
+    } else {
+        for x in w.iter_mut() {
+            *x = ((*x).clamp(lo, hi) >> shift) << shift;
+        }
     }
     Ok(mode)
+}
+
+/// The largest weight magnitude a Loihi synapse holds: 8 bits of mantissa and a sign, as
+/// Lava's Dense clips mixed-sign weights to `[-256, 255]`.
+const CONV_W_MIN: i32 = -256;
+const CONV_W_MAX: i32 = 255;
+
+/// Lava's fixed-point Conv kernel, probed on Lava 0.10.0 (`PyConvModelFixed`,
+/// `lava/proc/conv/models.py`): unlike Dense, it neither clips by sign mode nor drops the
+/// low bits that `num_weight_bits` cannot hold; the kernel is used as given (an odd weight
+/// stays odd), so this only checks it. `w` holds `w.len() / fan_in` output channels of
+/// `fan_in` weights each.
+///
+/// Refused, with the reason: a weight outside `[-256, 255]` (Lava would use it as given, a
+/// Loihi synapse cannot hold it), and a kernel one of whose sums can reach `2^23` in
+/// magnitude: Lava's Conv wraps its accumulator to 24 bits (`signed_clamp(x, bits=24)`),
+/// which the engine does not model.
+pub fn check_conv_weights(w: &[i32], fan_in: usize) -> Result<(), String> {
+    if let Some(&x) = w.iter().find(|&&x| !(CONV_W_MIN..=CONV_W_MAX).contains(&x)) {
+        return Err(format!(
+            "convolution weight {x} outside [{CONV_W_MIN}, {CONV_W_MAX}] (Lava's Conv uses \
+             weights as given, a Loihi synapse holds 8 bits and a sign)"
+        ));
+    }
+    for (o, row) in w.chunks(fan_in.max(1)).enumerate() {
+        let worst: i64 = row.iter().map(|&x| i64::from(x).abs()).sum();
+        if worst >= MAX_UV {
+            return Err(format!(
+                "output channel {o}'s kernel sums up to {worst} in magnitude, beyond the \
+                 24-bit accumulator that Lava's Conv wraps (not modelled)"
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// Applies the Dense weight exponent to an accumulated activation (arithmetic shift).
@@ -528,9 +572,31 @@ mod tests {
         assert_eq!(w, vec![3, 255, 0]);
         let mut w = vec![-3, -300];
         assert_eq!(encode_weights(&mut w, 6).unwrap(), SignMode::Inhibitory);
-        // shift 2: -3 >> 2 = -1 -> -4; clip -255 >> 2 = -64 -> -256
-        assert_eq!(w, vec![-4, -256]);
+        // shift 2 on the magnitudes (Lava 0.10.0's truncate_weights): 3 >> 2 = 0 -> 0;
+        // clip to -255, 255 >> 2 = 63 -> -252.
+        assert_eq!(w, vec![0, -252]);
+        // Mixed keeps the arithmetic shift: -3 >> 2 = -1 -> -4 at 7 bits (shift 2).
+        let mut w = vec![-3, 5];
+        encode_weights(&mut w, 7).unwrap();
+        assert_eq!(w, vec![-4, 4]);
         assert!(encode_weights(&mut [1, -1], 10).is_err());
+    }
+
+    #[test]
+    fn conv_weights_are_checked_not_encoded() {
+        // Odd and extreme values pass untouched (Lava's Conv does not truncate).
+        assert!(check_conv_weights(&[3, -3, 255, -256, 1], 5).is_ok());
+        assert!(check_conv_weights(&[256], 1).unwrap_err().contains("256"));
+        assert!(check_conv_weights(&[-257], 1).is_err());
+        // One channel of 2^15 weights of 255 sums to 8,355,840 < 2^23; 256 more pass it.
+        let w = vec![255; 1 << 15];
+        assert!(check_conv_weights(&w, 1 << 15).is_ok());
+        let mut w2 = w.clone();
+        w2.extend([255; 256]);
+        let e = check_conv_weights(&w2, w2.len()).unwrap_err();
+        assert!(e.contains("24-bit"), "{e}");
+        // The same weights split into two channels fit.
+        assert!(check_conv_weights(&w2, w2.len() / 2).is_ok());
     }
 
     #[test]

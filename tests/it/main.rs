@@ -10,6 +10,7 @@ mod chip_rule;
 mod common;
 mod dynapcnn_rules;
 mod engine;
+mod lava_probe;
 mod loihi2;
 mod map_golden;
 mod map_props;
