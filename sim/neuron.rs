@@ -244,6 +244,15 @@ pub fn hardware_groups(net: &Network) -> Result<Vec<Vec<usize>>, NeuronError> {
     let groups = crate::map::groups(net);
     for g in &groups {
         let first = &net.layers[g.layers[0]];
+        let input_pool = g.inputs.is_empty()
+            && g.layers.len() == 1
+            && matches!(&first.op, Op::Pool(p) if p.kind != PoolKind::Max);
+        if input_pool {
+            return Err(unsupported(
+                &first.name,
+                "pools the network input: the DynapCNN mapper places such a pooling on the DVS layer (`--input-source dvs`, as sinabs does), but the engine does not simulate DVS-layer pooling yet; pool the input before the model instead",
+            ));
+        }
         if !first.has_weights() {
             return Err(unsupported(
                 &first.name,

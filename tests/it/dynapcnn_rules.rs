@@ -224,6 +224,13 @@ fn dvs_input_pooling_runs_on_the_dvs_layer() {
     assert!(p.ok, "{:?}", p.violations);
     assert_eq!(placed(&p), vec![(128, 4096, 4, vec![0])]);
     assert!(p.notes.iter().any(|n| n.contains("DVS layer")));
+    // The engine does not simulate DVS-layer pooling yet, and says so.
+    let dir = tempdir("dvs-2ch-pool-run");
+    let net2 = model::load(&write(&dir, "m.toml", &net(2, sum2))).unwrap();
+    let err = HwNet::build(&chip::load("speck2f").unwrap(), &net2)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("DVS-layer pooling"), "{err}");
     // From the host the pooling has no core: sinabs refuses it (InvalidGraphStructure,
     // "Pooling layers have to be preceded by a spiking layer"), as we do.
     let p = map_toml("host-2ch-pool", &net(2, sum2), InputSource::Host);
