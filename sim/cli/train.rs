@@ -109,6 +109,16 @@ pub struct TrainArgs {
     /// ROI offsets a closed-loop tracker produces (its own error), see the README.
     #[arg(long, default_value_t = 0.0)]
     pub shift_sigma_px: f32,
+    /// Width (standard deviation) of the Gaussian target bump in each output population,
+    /// px (default 1.5). The paper's target (1 at the ball's neuron, 0.5 at its two
+    /// neighbours, 0 elsewhere) is a bump of sd 0.85 px (exp(-1 / (2 sd^2)) = 0.5).
+    #[arg(long, default_value_t = 1.5)]
+    pub target_sigma_px: f32,
+    /// Height of the target bump, spikes of the output neuron at the ball (default 4). The
+    /// argmax readout takes the first of tied maxima, so a low peak (few output spikes in
+    /// one step) leaves many ties and a bias towards index 0; a higher one resolves more.
+    #[arg(long, default_value_t = 4.0)]
+    pub target_peak: f32,
     /// Weight of the loss term on each layer's largest absolute weight (the paper's weight
     /// normalisation); 0 leaves it out.
     #[arg(long, default_value_t = 0.0)]
@@ -397,6 +407,14 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
         "--chip-rule-sinabs-weight must be a number >= 0"
     );
     anyhow::ensure!(
+        a.target_sigma_px.is_finite() && a.target_sigma_px > 0.0,
+        "--target-sigma-px must be a positive number"
+    );
+    anyhow::ensure!(
+        a.target_peak.is_finite() && a.target_peak > 0.0,
+        "--target-peak must be a positive number"
+    );
+    anyhow::ensure!(
         a.shift_sigma_px.is_finite() && a.shift_sigma_px >= 0.0,
         "--shift-sigma-px must be a number >= 0"
     );
@@ -511,10 +529,11 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<Outcome> {
         seed: a.seed,
         shift_px: a.shift_px,
         shift_sigma_px: a.shift_sigma_px,
+        sigma_px: a.target_sigma_px,
+        peak: a.target_peak,
         weight_max_penalty: a.weight_max_penalty,
         synops_weight: a.synops_weight,
         chip_rule_sinabs_weight: a.chip_rule_sinabs_weight,
-        ..TrainConfig::default()
     };
     if !a.json {
         println!(
@@ -852,6 +871,13 @@ fn write_model(
     }
     if cfg.shift_sigma_px > 0.0 {
         command += &format!(" --shift-sigma-px {}", cfg.shift_sigma_px);
+    }
+    let defaults = TrainConfig::default();
+    if cfg.sigma_px != defaults.sigma_px {
+        command += &format!(" --target-sigma-px {}", cfg.sigma_px);
+    }
+    if cfg.peak != defaults.peak {
+        command += &format!(" --target-peak {}", cfg.peak);
     }
     let shifts = if cfg.shift_sigma_px > 0.0 {
         format!(

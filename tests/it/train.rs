@@ -294,6 +294,29 @@ fn train_cli_writes_weights_and_checks_them_on_the_chip() {
     }
     assert!(out.exists());
     assert!(j["chip_rule_stage"].is_null(), "off by default: {j}");
+    assert_eq!(j["config"]["sigma_px"], 1.5, "{j}");
+    assert_eq!(j["config"]["peak"], 4.0, "{j}");
+    // The target bump's width and height: in the config, and they move the weights.
+    let plain = std::fs::read(&out).unwrap();
+    let r = train(&[
+        "--epochs",
+        "2",
+        "--frames",
+        "150",
+        "--json",
+        "--target-sigma-px",
+        "0.85",
+        "--target-peak",
+        "8",
+    ]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let jt: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
+    assert!(
+        (jt["config"]["sigma_px"].as_f64().unwrap() - 0.85).abs() < 1e-6,
+        "{jt}"
+    );
+    assert_eq!(jt["config"]["peak"], 8.0, "{jt}");
+    assert_ne!(std::fs::read(&out).unwrap(), plain);
     assert_eq!(j["chip_rule_paper_steps"], 8);
     // The chip-rule stage after the sinabs one, and on its own from the model's weights.
     for sinabs_epochs in ["1", "0"] {
@@ -436,6 +459,10 @@ fn train_cli_writes_weights_and_checks_them_on_the_chip() {
         ),
         (vec!["--shift-sigma-px=-1"], "--shift-sigma-px"),
         (vec!["--shift-sigma-px=nan"], "--shift-sigma-px"),
+        (vec!["--target-sigma-px=0"], "--target-sigma-px"),
+        (vec!["--target-sigma-px=nan"], "--target-sigma-px"),
+        (vec!["--target-peak=-1"], "--target-peak"),
+        (vec!["--target-peak=nan"], "--target-peak"),
         (vec!["--lr-schedule", "linear"], "step:EVERY:FACTOR"),
         (vec!["--lr-schedule", "step:0:0.5"], "step:EVERY:FACTOR"),
         (vec!["--lr-schedule", "step:2:1.5"], "step:EVERY:FACTOR"),

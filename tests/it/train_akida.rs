@@ -290,7 +290,11 @@ fn train_cli_for_akida_writes_a_model_the_engine_runs() {
     );
     assert_eq!(std::fs::read_to_string(&model).unwrap(), first_model);
     // Defaults leave the header as it was before the flags existed.
-    assert!(!first_model.contains("--lr-schedule") && !first_model.contains("--shift-sigma-px"));
+    assert!(
+        !first_model.contains("--lr-schedule")
+            && !first_model.contains("--shift-sigma-px")
+            && !first_model.contains("--target-")
+    );
     // A schedule and a normal shift: in the JSON and in the header's command.
     let r = with(&[
         "--epochs",
@@ -302,15 +306,27 @@ fn train_cli_for_akida_writes_a_model_the_engine_runs() {
         "step:1:0.5",
         "--shift-sigma-px",
         "1.5",
+        "--target-sigma-px",
+        "0.85",
+        "--target-peak",
+        "6",
     ]);
     assert_eq!(r.code, 0, "{}", r.stderr);
     let j: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
     assert_eq!(j["config"]["shift_sigma_px"], 1.5, "{j}");
     assert_eq!(j["config"]["lr_schedule"]["kind"], "step", "{j}");
     assert_eq!(j["config"]["lr_schedule"]["every"], 1, "{j}");
+    assert!(
+        (j["config"]["sigma_px"].as_f64().unwrap() - 0.85).abs() < 1e-6,
+        "{j}"
+    );
+    assert_eq!(j["config"]["peak"], 6.0, "{j}");
     let header = std::fs::read_to_string(&model).unwrap();
     assert!(
-        header.contains("--lr-schedule step:1:0.5") && header.contains("--shift-sigma-px 1.5"),
+        header.contains("--lr-schedule step:1:0.5")
+            && header.contains("--shift-sigma-px 1.5")
+            && header.contains("--target-sigma-px 0.85")
+            && header.contains("--target-peak 6"),
         "{header}"
     );
     assert_ne!(std::fs::read(&out).unwrap(), first);
