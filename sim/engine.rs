@@ -1281,7 +1281,8 @@ mod tests {
 
     /// The DynapCNN chip rule's batch paths agree: AVX2 and portable rows, and the two-pass
     /// batch (arithmetic, then timing) against the event-by-event loop, give the same report
-    /// to the picosecond and the same states and spikes in every layer; on the trained
+    /// to the picosecond and the same states and spikes in every layer (and so do the
+    /// two-pass batch's general loops and its specialised ones, traced and untraced); on the trained
     /// network's mapped layout (also with biases that leak on slow-clock ticks, which makes
     /// the batches uncoalesced, and output decimation) and on a layout with a layer split
     /// over two cores, with multi-count input, over frames that make every layer spike.
@@ -1341,18 +1342,24 @@ mod tests {
                     })
                     .collect();
                 let frame = Frame::new(eng.hw.input, data).unwrap();
-                let mut runs = Vec::new();
-                for (portable, per_event) in
-                    [(true, true), (true, false), (false, true), (false, false)]
-                {
-                    sim::force_portable(portable);
-                    sim::force_per_event(per_event);
-                    runs.push(format!("{:?}", eng.simulate(&frame, true).unwrap()));
-                }
-                sim::force_portable(false);
-                sim::force_per_event(false);
-                for r in &runs[1..] {
-                    assert_eq!(&runs[0], r);
+                // Traced, every layer counts spikes per neuron; untraced, only the output
+                // layer sums its output (`time_single`'s two variants).
+                for traced in [true, false] {
+                    let mut runs = Vec::new();
+                    for portable in [true, false] {
+                        for (per_event, general) in [(true, false), (false, true), (false, false)] {
+                            sim::force_portable(portable);
+                            sim::force_per_event(per_event);
+                            sim::force_general(general);
+                            runs.push(format!("{:?}", eng.simulate(&frame, traced).unwrap()));
+                        }
+                    }
+                    sim::force_portable(false);
+                    sim::force_per_event(false);
+                    sim::force_general(false);
+                    for r in &runs[1..] {
+                        assert_eq!(&runs[0], r, "traced {traced}");
+                    }
                 }
                 let res = eng.simulate(&frame, false).unwrap();
                 for (s, l) in spiked.iter_mut().zip(&res.stats.layers) {
@@ -1361,9 +1368,14 @@ mod tests {
                 }
             }
         }
-        // Not vacuous: every layer spiked in some frame, and leak ticks ran.
+        // Not vacuous: every layer spiked in some frame, and leak ticks ran; the
+        // specialised loops apply to every layer (one target a neuron, one-vector rows).
         assert!(spiked.iter().all(|&s| s > 0), "{spiked:?}");
         assert!(leaked > 0);
+        for p in &engines[0].prog {
+            assert!(!p.post1.is_empty());
+            assert!(p.conv_spans().is_none() || (1..=16).contains(&(p.rf_n_max * p.f)));
+        }
     }
 
     /// Coalesced chip-rule output (one queued batch per served batch and destination) gives

@@ -116,6 +116,11 @@ pub(crate) struct PLayer {
     pub post_off: Vec<u32>,
     /// See [`Self::post_off`].
     pub post_tg: Vec<u32>,
+    /// DynapCNN, where no neuron has more than one post-pool target (DynapCNN's sum pools
+    /// do not overlap: every shipped network): neuron `q`'s one target, [`NO_TARGET`] where
+    /// pooling drops it. What [`Self::post_of`] gives, in one load a spike instead of two
+    /// offsets and a slice. Empty otherwise (overlapping pools keep [`Self::post_of`]).
+    pub post1: Vec<u32>,
     /// Conv: per input position of one channel (`h * w` of them), the output rows an event
     /// there reaches, the weight offset for channel 0 (see [`Self::rf_at`]).
     pub rf: Vec<Rf>,
@@ -126,6 +131,9 @@ pub(crate) struct PLayer {
     pub rf_chan: usize,
     /// Conv: weight offset from one reached output row to the next, `sh * kw * f`.
     pub rf_step: usize,
+    /// Conv: the most output positions any input position reaches in one output row (the
+    /// largest [`Rf::n`]): with [`Self::f`], the longest row an event updates.
+    pub rf_n_max: usize,
     /// Grouped conv: `(input channels per group, output channels per group, input positions
     /// per channel)`; an event at input channel `c` reaches only output channels
     /// `g * fpg .. (g + 1) * fpg`, `g = c / cpg`. `None` for dense layers.
@@ -296,6 +304,7 @@ impl PLayer {
                 .collect(),
             post_off: Vec::new(),
             post_tg: Vec::new(),
+            post1: Vec::new(),
             slots,
             full,
             tiling: gl.tile,
@@ -309,6 +318,7 @@ impl PLayer {
             rf_div: DivBy::new(1),
             rf_chan: 0,
             rf_step: 0,
+            rf_n_max: 0,
             grouped: (hw.groups > 1 && matches!(hw.synapses, Synapses::Conv { .. })).then(|| {
                 (
                     cin / hw.groups,
@@ -324,6 +334,7 @@ impl PLayer {
                 post_targets(hw, q % f, q / f, |t| pl.post_tg.push(t as u32));
                 pl.post_off.push(pl.post_tg.len() as u32);
             }
+            pl.post1 = single_targets(&pl.post_off, &pl.post_tg);
         }
         if !full {
             pl.franges = pl
@@ -519,6 +530,7 @@ impl PLayer {
             self.rf_div = DivBy::new(h * w);
         }
         self.rf = receptive_fields(self, nin);
+        self.rf_n_max = self.rf.iter().map(|r| r.n as usize).max().unwrap_or(0);
     }
 
     /// Conv: [`Self::rf`]'s entry for input index `idx` (any channel): the entry of its
@@ -650,6 +662,25 @@ impl PLayer {
         }
     }
 }
+
+/// [`PLayer::post1`] of the target table `post_tg[post_off[q]..post_off[q + 1]]`: each
+/// neuron's one target or [`NO_TARGET`]; empty where a neuron has two or more, or a target
+/// is [`NO_TARGET`] itself.
+fn single_targets(post_off: &[u32], post_tg: &[u32]) -> Vec<u32> {
+    let mut one = Vec::with_capacity(post_off.len().saturating_sub(1));
+    for w in post_off.windows(2) {
+        match &post_tg[w[0] as usize..w[1] as usize] {
+            [] => one.push(NO_TARGET),
+            &[t] if t != NO_TARGET => one.push(t),
+            _ => return Vec::new(),
+        }
+    }
+    one
+}
+
+/// [`PLayer::post1`]'s entry for a neuron that pooling drops (a target index no layer
+/// reaches: a layer's outputs are counted in `u32`).
+pub(crate) const NO_TARGET: u32 = u32::MAX;
 
 /// Post-pool C-order targets of neuron `(f, pos)`.
 #[inline]
@@ -998,6 +1029,7 @@ mod tests {
             lif_bias: Vec::new(),
             post_off: Vec::new(),
             post_tg: Vec::new(),
+            post1: Vec::new(),
             slots: Vec::new(),
             full: true,
             tiling: None,
@@ -1011,6 +1043,7 @@ mod tests {
             rf_div: DivBy::new(1),
             rf_chan: 0,
             rf_step: 0,
+            rf_n_max: 0,
             grouped: None,
         };
         pl.set_receptive_fields(cin * h * w);
@@ -1145,6 +1178,46 @@ mod tests {
     /// `DivBy` equals `/` and `%` (`div_rem` and `rem`): small divisors, powers of two and
     /// their neighbours, the largest ones, over numerators at the ends of the 32-bit range
     /// and near multiples.
+    /// [`PLayer::post1`] lists exactly [`PLayer::post_of`]'s one target (or none) of every
+    /// neuron of the DynapCNN ball network's layers (sum pools, some neurons cropped), and
+    /// is empty for a table where a neuron has two targets.
+    #[test]
+    fn single_targets_equal_the_target_lists() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let chip = crate::chip::load_path(&root.join("chips/speck2f.toml")).unwrap();
+        let net = crate::model::load(&root.join("models/ball-dynapcnn-trained.toml")).unwrap();
+        let layout = crate::engine::Layout::sequential(&chip, &net).unwrap();
+        let eng =
+            crate::engine::Engine::new(&chip, &net, &layout, &crate::engine::RunOptions::default())
+                .unwrap();
+        let (mut one, mut none) = (0, 0);
+        for p in &eng.prog {
+            assert_eq!(p.post1.len(), p.post_off.len() - 1);
+            for (q, &t) in p.post1.iter().enumerate() {
+                match p.post_of(q) {
+                    [] => {
+                        assert_eq!(t, NO_TARGET);
+                        none += 1;
+                    }
+                    &[u] => {
+                        assert_eq!(t, u);
+                        one += 1;
+                    }
+                    more => panic!("neuron {q}: {more:?}"),
+                }
+            }
+        }
+        // Not vacuous: both kinds occur (conv2's 13 x 13 map loses its last row and column
+        // to the 2 x 2 pool).
+        assert!(one > 1000 && none > 0, "{one} {none}");
+        assert_eq!(single_targets(&[0, 1, 1, 3], &[7, 8, 9]), Vec::<u32>::new());
+        assert_eq!(
+            single_targets(&[0, 1, 1, 2], &[7, 9]),
+            vec![7, NO_TARGET, 9]
+        );
+        assert_eq!(single_targets(&[0, 1], &[NO_TARGET]), Vec::<u32>::new());
+    }
+
     #[test]
     fn fast_division_equals_the_division() {
         let mut ds: Vec<u64> = (1..300).collect();

@@ -81,7 +81,7 @@ pub(super) fn force_portable(on: bool) -> bool {
 }
 
 #[cfg(test)]
-pub(super) use chip::force_per_event;
+pub(super) use chip::{force_general, force_per_event};
 
 /// An event value: spike count (DynapCNN), 1 (Loihi), activation or potential (Akida).
 type Msg = (u32, i32);

@@ -7,7 +7,8 @@
 use super::Avx2;
 use super::{mark_period, Ev, LayerState, Msg, Portable, Sim};
 use crate::engine::core::Counts;
-use crate::engine::program::PLayer;
+use crate::engine::mesh::Path;
+use crate::engine::program::{PLayer, NO_TARGET};
 use crate::engine::queue::{Phase, Ps};
 use crate::engine::{Mode, Tm};
 use crate::neuron::dynapcnn::{Rule16, SpikeSink};
@@ -174,9 +175,15 @@ impl ChipRow for Avx2 {
         base: u32,
         spk: &mut impl SpikeSink,
     ) {
+        // Every state and weight row has `ROW_SLACK` words of slack past its end. Short of
+        // it is a bug: a panic, not a fall-back to the general row, whose set-up the
+        // compiler then hoisted into every short row's caller (callgrind).
         let (Some(x), Some(wi)) = (v.first_chunk_mut::<16>(), w.first_chunk::<16>()) else {
-            // Short of slack (never, see `ROW_SLACK`): the general row checks and panics.
-            return self.row(r, v, w, len, base, spk);
+            panic!(
+                "chip-rule row without its slack: {} states, {} weights",
+                v.len(),
+                w.len()
+            );
         };
         let m = block256(self.0, r, x, wi, Some(pulp::cast(LIVE16[len.min(16)])));
         if m != 0 {
@@ -471,21 +478,41 @@ fn integrate_batch<K: ChipRow>(
     events: &[Msg],
     spk: &mut Vec<u32>,
     recs: &mut Vec<(u32, u32)>,
-) {
-    // One record per repetition, written in place (no growth path in the loops).
-    let reps: usize = events.iter().map(|e| e.1.max(0) as usize).sum();
-    recs.clear();
-    recs.resize(reps, (0, 0));
+) -> Spiked {
+    // One record per repetition, written in place (no growth path in the loops). Both
+    // buffers keep their length from batch to batch: clearing and refilling them was a
+    // `memset` a batch. `odd` is zero where every event is one repetition.
+    let (reps, odd) = events.iter().fold((0usize, 0i32), |(r, o), e| {
+        (r + e.1.max(0) as usize, o | (e.1 ^ 1))
+    });
+    if recs.len() < reps {
+        recs.resize(reps, (0, 0));
+    }
+    let recs = &mut recs[..reps];
     let mut fired = Fired {
         buf: std::mem::take(spk),
         n: 0,
     };
     match p.conv_spans() {
+        // Every row one vector (every convolution of the shipped networks).
+        Some(steps) if p.rf_n_max * p.f <= 16 && !general_forced() => {
+            integrate_short_conv(k, rule, p, steps, v, events, &mut fired, recs)
+        }
         Some(steps) => integrate_conv(k, rule, p, steps, v, events, &mut fired, recs),
         None => integrate_linear(k, rule, p, v, events, &mut fired, recs),
     }
-    fired.buf.truncate(fired.n);
+    let n = fired.n;
     *spk = fired.buf;
+    Spiked { n, unit: odd == 0 }
+}
+
+/// What [`integrate_batch`] leaves for [`time_batch`] besides its records and spikes.
+#[derive(Clone, Copy)]
+struct Spiked {
+    /// The batch's spikes: the first `n` of the spike buffer (the rest is room).
+    n: usize,
+    /// Every event is one repetition: a group's records are its events.
+    unit: bool,
 }
 
 /// [`integrate_batch`] on a convolution: a few short rows per event (`steps`: the position
@@ -502,9 +529,11 @@ fn integrate_conv<K: ChipRow>(
     fired: &mut Fired,
     recs: &mut [(u32, u32)],
 ) {
+    // `move`: the scalars are copied into the closure, not read through references to
+    // the caller's, which the loop reloaded from memory on every row.
     k.run(
         #[inline(always)]
-        || {
+        move || {
             let rk = k.prepare(rule);
             let f = p.f;
             let ws = p.span_weights16();
@@ -537,6 +566,58 @@ fn integrate_conv<K: ChipRow>(
     )
 }
 
+/// [`integrate_conv`] on a convolution whose every row fits one vector (at most 16
+/// neurons: [`PLayer::rf_n_max`] positions times the channels): the same rows in the same
+/// order, as short rows, with no branch to [`long_rows`] in the loop, whose set-up the
+/// compiler hoisted into every event of the general loop.
+#[allow(clippy::too_many_arguments)]
+#[inline(never)]
+fn integrate_short_conv<K: ChipRow>(
+    k: K,
+    rule: &Rule16,
+    p: &PLayer,
+    (dpos, dw): (usize, usize),
+    v: &mut [i16],
+    events: &[Msg],
+    fired: &mut Fired,
+    recs: &mut [(u32, u32)],
+) {
+    // `move`: the scalars are copied into the closure, not read through references to
+    // the caller's, which the loop reloaded from memory on every row.
+    k.run(
+        #[inline(always)]
+        move || {
+            let rk = k.prepare(rule);
+            let f = p.f;
+            let ws = p.span_weights16();
+            let dq = dpos * f;
+            let mut recs = recs.iter_mut();
+            for &(idx, val) in events {
+                if val <= 0 {
+                    continue;
+                }
+                let r = p.rf_at(idx as usize);
+                let (q0, w0, rows) = (r.pos as usize * f, r.w as usize, r.rows as usize);
+                let len = r.n as usize * f;
+                let syn = len * rows;
+                for _ in 0..val {
+                    fired.room(syn);
+                    let (mut q, mut wo) = (q0, w0);
+                    for _ in 0..rows {
+                        k.short_row(&rk, &mut v[q..], &ws[wo..], len, q as u32, fired);
+                        q += dq;
+                        wo = wo.wrapping_sub(dw);
+                    }
+                    // One record per repetition (`integrate_batch` counted them).
+                    if let Some(x) = recs.next() {
+                        *x = (syn as u32, fired.n as u32);
+                    }
+                }
+            }
+        },
+    )
+}
+
 /// [`integrate_conv`]'s rows of an event whose rows are longer than one vector (none on
 /// the shipped networks): out of line, so that the short rows' loop does not carry the
 /// general row's set-up.
@@ -553,9 +634,11 @@ fn long_rows<K: ChipRow>(
     len: usize,
     fired: &mut Fired,
 ) {
+    // `move`: the scalars are copied into the closure, not read through references to
+    // the caller's, which the loop reloaded from memory on every row.
     k.run(
         #[inline(always)]
-        || {
+        move || {
             for _ in 0..rows {
                 k.row(rk, &mut v[q..], &ws[wo..], len, q as u32, fired);
                 q += dq;
@@ -576,9 +659,11 @@ fn integrate_linear<K: ChipRow>(
     fired: &mut Fired,
     recs: &mut [(u32, u32)],
 ) {
+    // `move`: the scalars are copied into the closure, not read through references to
+    // the caller's, which the loop reloaded from memory on every row.
     k.run(
         #[inline(always)]
-        || {
+        move || {
             let rk = k.prepare(rule);
             let f = p.f;
             let ws = p.span_weights16();
@@ -597,17 +682,26 @@ fn integrate_linear<K: ChipRow>(
 }
 
 /// The second pass of a batch whose arithmetic [`integrate_batch`] did (its records in
-/// `io.tg`, its spikes in `io.spk`): the timing and the output event by event, what
-/// [`serve_events`] computes, in the same order. The arithmetic's loops then hold only
-/// what they read, and this one only what it counts.
+/// `io.tg`, its spikes in `io.spk`, `sp` saying how many): the timing and the output event
+/// by event, what [`serve_events`] computes, in the same order. The arithmetic's loops then
+/// hold only what they read, and this one only what it counts.
 #[inline(never)]
 fn time_batch(
     p: &PLayer,
     c: BatchRule,
+    sp: Spiked,
     events: &[Msg],
     groups: &[(Ps, u32)],
     io: &mut BatchIo<'_>,
 ) {
+    if c.decimate == 0 && !p.post1.is_empty() && !general_forced() {
+        let st = &*io.st;
+        return if st.spikes.is_empty() && st.out_sum.is_empty() {
+            time_single::<false>(&p.post1, c, sp, events, groups, io)
+        } else {
+            time_single::<true>(&p.post1, c, sp, events, groups, io)
+        };
+    }
     let BatchRule {
         tm, fan, decimate, ..
     } = c;
@@ -617,30 +711,19 @@ fn time_batch(
         decimator,
         ..
     } = &mut *io.st;
-    let (recs, spk, out, sent) = (&*io.tg, &*io.spk, &mut *io.out, &mut *io.sent);
+    let (recs, spk, out, sent) = (&*io.tg, &io.spk[..sp.n], &mut *io.out, &mut *io.sent);
     let (post_off, post_tg) = (&p.post_off[..], &p.post_tg[..]);
     let post = |q: u32| {
         let q = q as usize;
         &post_tg[post_off[q] as usize..post_off[q + 1] as usize]
     };
-    // Events of one repetition each (every event inside the network): a group's records
-    // are its events.
-    let unit = events.iter().all(|e| e.1 == 1);
     let mut n = Counts::default();
     let mut clock = io.clock;
     let (mut from, mut rec, mut prev) = (0, 0, 0);
     for &(arrival, to) in groups {
         clock = clock.max(arrival);
         let begin = clock;
-        // The group's repetitions, in `recs`' order.
-        let reps: usize = if unit {
-            to as usize - from
-        } else {
-            events[from..to as usize]
-                .iter()
-                .map(|e| e.1.max(0) as usize)
-                .sum()
-        };
+        let reps = group_reps(sp.unit, &events[from..to as usize]);
         for &(syn, end) in &recs[rec..rec + reps] {
             let fired = &spk[prev as usize..end as usize];
             prev = end;
@@ -669,7 +752,93 @@ fn time_batch(
         }
         from = to as usize;
     }
-    n.spikes = spk.len() as u64;
+    n.spikes = sp.n as u64;
+    n.messages_in = rec as u64;
+    io.clock = clock;
+    io.n.add(&n);
+}
+
+/// The records (repetitions) of one arrival group's `events`.
+#[inline(always)]
+fn group_reps(unit: bool, events: &[Msg]) -> usize {
+    if unit {
+        events.len()
+    } else {
+        events.iter().map(|e| e.1.max(0) as usize).sum()
+    }
+}
+
+/// [`time_batch`] without the output decimator on a layer whose neurons have at most one
+/// target each ([`PLayer::post1`]): the same spikes, counts, output and timing as
+/// [`fire_out`] per spike, with one table load a spike and the packets written into room
+/// made for all the batch's spikes at once (a packet only where the spike has a target).
+/// `COUNT`: the layer keeps per-neuron spike counts or output sums (traced, or an output
+/// layer); without, the loop holds neither.
+#[inline(never)]
+fn time_single<const COUNT: bool>(
+    post1: &[u32],
+    c: BatchRule,
+    sp: Spiked,
+    events: &[Msg],
+    groups: &[(Ps, u32)],
+    io: &mut BatchIo<'_>,
+) {
+    let BatchRule { tm, fan, .. } = c;
+    let LayerState {
+        spikes, out_sum, ..
+    } = &mut *io.st;
+    let (recs, spk, sent) = (&*io.tg, &io.spk[..sp.n], &mut *io.sent);
+    let out = &mut *io.out;
+    // `out[..m]` the packets so far; the rest room, one packet a spike.
+    let mut m = out.len();
+    out.resize(m + spk.len(), (0, 0));
+    let room = &mut out[..];
+    let mut n = Counts::default();
+    let mut clock = io.clock;
+    let (mut from, mut rec, mut prev) = (0, 0, 0);
+    for &(arrival, to) in groups {
+        clock = clock.max(arrival);
+        let begin = clock;
+        let reps = group_reps(sp.unit, &events[from..to as usize]);
+        for &(syn, end) in &recs[rec..rec + reps] {
+            let fired = &spk[prev as usize..end as usize];
+            prev = end;
+            let start = m;
+            for &q in fired {
+                let t = post1[q as usize];
+                if COUNT {
+                    if let Some(x) = spikes.get_mut(q as usize) {
+                        *x += 1;
+                    }
+                    if let Some(x) = out_sum.get_mut(t as usize) {
+                        *x += 1;
+                    }
+                }
+                // Written always, kept only for a target: no branch on the target.
+                room[m] = (t, 1);
+                m += usize::from(t != NO_TARGET);
+            }
+            let made = (m - start) as u64;
+            clock += tm.msg_in
+                + u64::from(syn) * tm.synop
+                + fired.len() as u64 * tm.spike
+                + made * fan * tm.msg_out;
+            n.synops += u64::from(syn);
+            if made > 0 && fan > 0 {
+                sent.push((clock, m as u32));
+            } else {
+                m = start;
+            }
+        }
+        rec += reps;
+        io.worked += clock - begin;
+        if let Some(v) = io.busy.as_deref_mut() {
+            mark_period(v, begin, clock);
+        }
+        from = to as usize;
+    }
+    out.truncate(m);
+    n.spikes = sp.n as u64;
     n.messages_in = rec as u64;
     io.clock = clock;
     io.n.add(&n);
@@ -686,6 +855,29 @@ thread_local! {
 #[cfg(test)]
 pub(in crate::engine) fn force_per_event(on: bool) {
     PER_EVENT.with(|p| p.set(on));
+}
+
+#[cfg(test)]
+thread_local! {
+    static GENERAL: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Tests: this thread's two-pass batches take their general loops ([`integrate_conv`],
+/// [`time_batch`] with [`fire_out`]) and batches' output its general routing
+/// ([`Sim::emit_all`]'s loop over destinations) even where the specialised ones
+/// ([`integrate_short_conv`], [`time_single`], [`Sim::emit_one`]) apply (`true`), or the
+/// engine's choice (`false`).
+#[cfg(test)]
+pub(in crate::engine) fn force_general(on: bool) {
+    GENERAL.with(|p| p.set(on));
+}
+
+#[inline(always)]
+fn general_forced() -> bool {
+    #[cfg(test)]
+    return GENERAL.with(|p| p.get());
+    #[cfg(not(test))]
+    false
 }
 
 #[inline(always)]
@@ -713,11 +905,11 @@ fn serve_events_best(
         let (v, spk, recs) = (&mut io.st.v16, &mut *io.spk, &mut *io.tg);
         #[cfg(target_arch = "x86_64")]
         if let Some(simd) = super::avx2() {
-            integrate_batch(Avx2(simd), rule, p, v, events, spk, recs);
-            return time_batch(p, c, events, groups, io);
+            let sp = integrate_batch(Avx2(simd), rule, p, v, events, spk, recs);
+            return time_batch(p, c, sp, events, groups, io);
         }
-        integrate_batch(Portable, rule, p, v, events, spk, recs);
-        return time_batch(p, c, events, groups, io);
+        let sp = integrate_batch(Portable, rule, p, v, events, spk, recs);
+        return time_batch(p, c, sp, events, groups, io);
     }
     #[cfg(target_arch = "x86_64")]
     if let Some(simd) = super::avx2() {
@@ -948,6 +1140,9 @@ impl Sim<'_> {
         if self.pend.len() < dests.len() {
             self.pend.resize_with(dests.len(), Pending::default);
         }
+        if let ([d], false) = (&dests[..], general_forced()) {
+            return self.emit_one(l, s, &d.path, sent, &out[..last as usize]);
+        }
         let (mut msgs, mut ew, mut ns) = (0, 0, 0);
         let mut from = 0;
         for &(depart, to) in sent {
@@ -972,6 +1167,32 @@ impl Sim<'_> {
         }
         let sc = &mut self.ls[l].slot_counts[s];
         sc.messages_out += msgs;
+        sc.hops_ew += ew;
+        sc.hops_ns += ns;
+    }
+
+    /// [`Self::emit_all`] for a slot with one destination (every layer of the shipped
+    /// DynapCNN networks), reached over `path`: the same routes charged in the same order,
+    /// with the destination's pending batch looked up once, not once an event, and the hop
+    /// counts summed as `emit_all` sums them (`out`: every packet sent).
+    fn emit_one(&mut self, l: usize, s: usize, path: &Path, sent: &[(Ps, u32)], out: &[Msg]) {
+        let pend = &mut self.pend[0];
+        if pend.events.capacity() == 0 {
+            pend.events = self.pool.pop().unwrap_or_default();
+        }
+        let at = pend.events.len() as u32;
+        pend.groups.reserve(sent.len());
+        let (mut ew, mut ns, mut from) = (0, 0, 0);
+        for &(depart, to) in sent {
+            let r = self.mesh.send_path(path, depart, u64::from(to - from));
+            ew += r.hops_ew;
+            ns += r.hops_ns;
+            pend.groups.push((r.arrival, at + to));
+            from = to;
+        }
+        pend.events.extend_from_slice(out);
+        let sc = &mut self.ls[l].slot_counts[s];
+        sc.messages_out += out.len() as u64;
         sc.hops_ew += ew;
         sc.hops_ns += ns;
     }
