@@ -205,6 +205,7 @@ pub(super) struct Scratch {
     gpool: Vec<Vec<(Ps, u32)>>,
     pend: Vec<Pending>,
     tg: Vec<(u32, u32)>,
+    room: Vec<Msg>,
     buckets: Vec<Vec<Msg>>,
 }
 
@@ -235,6 +236,9 @@ pub(super) struct Sim<'a> {
     pend: Vec<Pending>,
     /// Scratch: the output rows one event reaches.
     tg: Vec<(u32, u32)>,
+    /// Scratch: a chip-rule batch's output packets (see `chip::time_single`, which keeps
+    /// its length from batch to batch: what lies past the packets sent is room).
+    room: Vec<Msg>,
     /// Scratch: per destination slot, the spikes of one targeted send.
     buckets: Vec<Vec<Msg>>,
     /// Scratch: per slot of a consumer layer, what the batch being sent costs it.
@@ -385,6 +389,7 @@ impl<'a> Sim<'a> {
             gpool,
             pend,
             tg,
+            room,
             buckets,
         } = scratch;
         q.clear();
@@ -425,6 +430,7 @@ impl<'a> Sim<'a> {
             gpool,
             pend,
             tg,
+            room,
             rec,
             buckets,
             tally: Vec::new(),
@@ -1256,6 +1262,7 @@ impl<'a> Sim<'a> {
             gpool: self.gpool,
             pend: self.pend,
             tg: self.tg,
+            room: self.room,
             buckets: self.buckets,
         };
         (result, scratch)

@@ -8,7 +8,7 @@ use super::Avx2;
 use super::{mark_period, Ev, LayerState, Msg, Portable, Sim};
 use crate::engine::core::Counts;
 use crate::engine::mesh::Path;
-use crate::engine::program::{PLayer, NO_TARGET};
+use crate::engine::program::{Geo, PLayer, NO_TARGET};
 use crate::engine::queue::{Phase, Ps};
 use crate::engine::{Mode, Tm};
 use crate::neuron::dynapcnn::{Rule16, SpikeSink};
@@ -37,6 +37,17 @@ trait ChipRow: Copy {
         v: &mut [i16],
         w: &[i16],
         len: usize,
+        base: u32,
+        spk: &mut impl SpikeSink,
+    );
+    /// One whole block of 16 neurons of a row (no lane past its end): [`Self::row`] with
+    /// `len = 16` on exactly 16 states and weights, for a loop that cut the row into
+    /// blocks once.
+    fn block16(
+        self,
+        r: &Self::Rule,
+        x: &mut [i16; 16],
+        w: &[i16; 16],
         base: u32,
         spk: &mut impl SpikeSink,
     );
@@ -78,6 +89,17 @@ impl ChipRow for Portable {
         spk: &mut impl SpikeSink,
     ) {
         r.row(v, w, len, base, spk);
+    }
+    #[inline(always)]
+    fn block16(
+        self,
+        r: &Rule16,
+        x: &mut [i16; 16],
+        w: &[i16; 16],
+        base: u32,
+        spk: &mut impl SpikeSink,
+    ) {
+        r.row(x, w, 16, base, spk);
     }
 }
 
@@ -161,6 +183,21 @@ impl ChipRow for Avx2 {
             if m != 0 {
                 lanes_of(m, o, spk);
             }
+        }
+    }
+
+    #[inline(always)]
+    fn block16(
+        self,
+        r: &Rule256,
+        x: &mut [i16; 16],
+        w: &[i16; 16],
+        base: u32,
+        spk: &mut impl SpikeSink,
+    ) {
+        let m = block256(self.0, r, x, w, None);
+        if m != 0 {
+            lanes_of(m, base, spk);
         }
     }
 
@@ -332,7 +369,8 @@ struct BatchIo<'b> {
     st: &'b mut LayerState,
     tg: &'b mut Vec<(u32, u32)>,
     spk: &'b mut Vec<u32>,
-    /// Every event's output packets, in order.
+    /// Every event's output packets, in order, up to the last one `sent` lists; past
+    /// it, what [`time_single`] left as room (the other loops clear it first and push).
     out: &'b mut Vec<Msg>,
     /// Per event with output (when it has destinations): when it leaves, and the end of
     /// its packets in `out`.
@@ -371,6 +409,7 @@ fn serve_events<K: ChipRow>(
     } = c;
     let st = &mut *io.st;
     let (tg, spk, out, sent) = (&mut *io.tg, &mut *io.spk, &mut *io.out, &mut *io.sent);
+    out.clear();
     let mut n = Counts::default();
     let mut clock = io.clock;
     let mut from = 0;
@@ -499,6 +538,10 @@ fn integrate_batch<K: ChipRow>(
             integrate_short_conv(k, rule, p, steps, v, events, &mut fired, recs)
         }
         Some(steps) => integrate_conv(k, rule, p, steps, v, events, &mut fired, recs),
+        // Rows of whole vectors (64 and 128 neurons on the shipped networks).
+        None if p.f.is_multiple_of(16) && !general_forced() => {
+            integrate_blocks(k, rule, p, v, events, &mut fired, recs)
+        }
         None => integrate_linear(k, rule, p, v, events, &mut fired, recs),
     }
     let n = fired.n;
@@ -681,6 +724,53 @@ fn integrate_linear<K: ChipRow>(
     )
 }
 
+/// [`integrate_linear`] on a layer of whole 16-neuron blocks (`f` a multiple of 16): the
+/// states cut into blocks once per batch, each event's weight row once per event, so that
+/// an event costs its blocks and a table load, not a general row's set-up.
+#[inline(never)]
+fn integrate_blocks<K: ChipRow>(
+    k: K,
+    rule: &Rule16,
+    p: &PLayer,
+    v: &mut [i16],
+    events: &[Msg],
+    fired: &mut Fired,
+    recs: &mut [(u32, u32)],
+) {
+    let Geo::Linear { col } = &p.geo else {
+        unreachable!("integrate_blocks on a convolution");
+    };
+    k.run(
+        #[inline(always)]
+        move || {
+            let rk = k.prepare(rule);
+            let f = p.f;
+            let ws = p.span_weights16();
+            let (vb, _) = v[..f].as_chunks_mut::<16>();
+            let mut recs = recs.iter_mut();
+            for &(idx, val) in events {
+                if val <= 0 {
+                    continue;
+                }
+                let wb = col[idx as usize] as usize * f;
+                let (wr, _) = ws[wb..wb + f].as_chunks::<16>();
+                for _ in 0..val {
+                    fired.room(f);
+                    let mut base = 0;
+                    for (x, w) in vb.iter_mut().zip(wr) {
+                        k.block16(&rk, x, w, base, fired);
+                        base += 16;
+                    }
+                    // One record per repetition (`integrate_batch` counted them).
+                    if let Some(x) = recs.next() {
+                        *x = (f as u32, fired.n as u32);
+                    }
+                }
+            }
+        },
+    )
+}
+
 /// The second pass of a batch whose arithmetic [`integrate_batch`] did (its records in
 /// `io.tg`, its spikes in `io.spk`, `sp` saying how many): the timing and the output event
 /// by event, what [`serve_events`] computes, in the same order. The arithmetic's loops then
@@ -712,6 +802,7 @@ fn time_batch(
         ..
     } = &mut *io.st;
     let (recs, spk, out, sent) = (&*io.tg, &io.spk[..sp.n], &mut *io.out, &mut *io.sent);
+    out.clear();
     let (post_off, post_tg) = (&p.post_off[..], &p.post_tg[..]);
     let post = |q: u32| {
         let q = q as usize;
@@ -771,9 +862,11 @@ fn group_reps(unit: bool, events: &[Msg]) -> usize {
 /// [`time_batch`] without the output decimator on a layer whose neurons have at most one
 /// target each ([`PLayer::post1`]): the same spikes, counts, output and timing as
 /// [`fire_out`] per spike, with one table load a spike and the packets written into room
-/// made for all the batch's spikes at once (a packet only where the spike has a target).
-/// `COUNT`: the layer keeps per-neuron spike counts or output sums (traced, or an output
-/// layer); without, the loop holds neither.
+/// for all the batch's spikes (a packet kept only where the spike has a target). The
+/// packets go to `io.out[..]` up to the last one `io.sent` lists; the rest of `io.out` is
+/// room, kept for the next batch (resizing it every batch was a `memset`). `COUNT`: the
+/// layer keeps per-neuron spike counts or output sums (traced, or an output layer);
+/// without, the loop holds neither.
 #[inline(never)]
 fn time_single<const COUNT: bool>(
     post1: &[u32],
@@ -789,18 +882,26 @@ fn time_single<const COUNT: bool>(
     } = &mut *io.st;
     let (recs, spk, sent) = (&*io.tg, &io.spk[..sp.n], &mut *io.sent);
     let out = &mut *io.out;
-    // `out[..m]` the packets so far; the rest room, one packet a spike.
-    let mut m = out.len();
-    out.resize(m + spk.len(), (0, 0));
+    if out.len() < spk.len() {
+        out.resize(spk.len(), (0, 0));
+    }
     let room = &mut out[..];
-    let mut n = Counts::default();
+    // The cost of a packet out, and of an event without spikes.
+    let (per_packet, quiet) = (fan * tm.msg_out, tm.msg_in);
+    let (mut synops, mut worked) = (0u64, 0);
     let mut clock = io.clock;
-    let (mut from, mut rec, mut prev) = (0, 0, 0);
+    // `room[..m]` the packets so far.
+    let (mut m, mut from, mut rec, mut prev) = (0, 0, 0, 0);
     for &(arrival, to) in groups {
         clock = clock.max(arrival);
         let begin = clock;
         let reps = group_reps(sp.unit, &events[from..to as usize]);
         for &(syn, end) in &recs[rec..rec + reps] {
+            synops += u64::from(syn);
+            clock += quiet + u64::from(syn) * tm.synop;
+            if end == prev {
+                continue;
+            }
             let fired = &spk[prev as usize..end as usize];
             prev = end;
             let start = m;
@@ -819,11 +920,7 @@ fn time_single<const COUNT: bool>(
                 m += usize::from(t != NO_TARGET);
             }
             let made = (m - start) as u64;
-            clock += tm.msg_in
-                + u64::from(syn) * tm.synop
-                + fired.len() as u64 * tm.spike
-                + made * fan * tm.msg_out;
-            n.synops += u64::from(syn);
+            clock += fired.len() as u64 * tm.spike + made * per_packet;
             if made > 0 && fan > 0 {
                 sent.push((clock, m as u32));
             } else {
@@ -831,17 +928,20 @@ fn time_single<const COUNT: bool>(
             }
         }
         rec += reps;
-        io.worked += clock - begin;
+        worked += clock - begin;
         if let Some(v) = io.busy.as_deref_mut() {
             mark_period(v, begin, clock);
         }
         from = to as usize;
     }
-    out.truncate(m);
-    n.spikes = sp.n as u64;
-    n.messages_in = rec as u64;
+    io.worked += worked;
     io.clock = clock;
-    io.n.add(&n);
+    io.n.add(&Counts {
+        synops,
+        spikes: sp.n as u64,
+        messages_in: rec as u64,
+        ..Counts::default()
+    });
 }
 
 #[cfg(test)]
@@ -865,7 +965,8 @@ thread_local! {
 /// Tests: this thread's two-pass batches take their general loops ([`integrate_conv`],
 /// [`time_batch`] with [`fire_out`]) and batches' output its general routing
 /// ([`Sim::emit_all`]'s loop over destinations) even where the specialised ones
-/// ([`integrate_short_conv`], [`time_single`], [`Sim::emit_one`]) apply (`true`), or the
+/// ([`integrate_short_conv`], [`integrate_blocks`], [`time_single`], [`Sim::emit_one`])
+/// apply (`true`), or the
 /// engine's choice (`false`).
 #[cfg(test)]
 pub(in crate::engine) fn force_general(on: bool) {
@@ -989,8 +1090,8 @@ impl Sim<'_> {
         };
         let mut spk = std::mem::take(&mut self.spk);
         let mut tg = std::mem::take(&mut self.tg);
-        let mut out: Vec<Msg> = self.pool.pop().unwrap_or_default();
-        out.clear();
+        // Not cleared: each path starts as it needs (see `BatchIo::out`).
+        let mut out = std::mem::take(&mut self.room);
         let mut sent: Vec<(Ps, u32)> = self.gpool.pop().unwrap_or_default();
         sent.clear();
         let mut io = BatchIo {
@@ -1025,8 +1126,7 @@ impl Sim<'_> {
         }
         self.spk = spk;
         self.tg = tg;
-        out.clear();
-        self.pool.push(out);
+        self.room = out;
         sent.clear();
         self.gpool.push(sent);
         let c = &mut self.cores[slot.core];
