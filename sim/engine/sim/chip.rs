@@ -520,10 +520,10 @@ fn integrate_batch<K: ChipRow>(
 ) -> Spiked {
     // One record per repetition, written in place (no growth path in the loops). Both
     // buffers keep their length from batch to batch: clearing and refilling them was a
-    // `memset` a batch. `odd` is zero where every event is one repetition.
-    let (reps, odd) = events.iter().fold((0usize, 0i32), |(r, o), e| {
-        (r + e.1.max(0) as usize, o | (e.1 ^ 1))
-    });
+    // `memset` a batch. `odd` is zero where every event is one repetition. Two reductions,
+    // not one fold of both: each vectorises, the fold of a pair did not (callgrind).
+    let reps: usize = events.iter().map(|e| e.1.max(0) as usize).sum();
+    let odd = events.iter().fold(0i32, |o, e| o | (e.1 ^ 1));
     if recs.len() < reps {
         recs.resize(reps, (0, 0));
     }
