@@ -163,8 +163,10 @@ fn simulate(
         });
     }
     let values = |frame: &Frame| -> Vec<i64> {
-        frame
-            .data
+        let pooled = hw.dvs_pool.map(|p| p.apply(hw.input, &frame.data));
+        pooled
+            .as_deref()
+            .unwrap_or(&frame.data)
             .iter()
             .map(|&v| match hw.arith {
                 Arith::Dynapcnn => v.min(crate::io::MAX_INPUT_COUNT) as i64,

@@ -238,6 +238,10 @@ pub struct RunOptions {
     /// Record each core's busy periods during the run's first inference
     /// (`inferences[0].core_busy`, the `plot run` timeline). Off: nothing is recorded.
     pub busy_timeline: bool,
+    /// DynapCNN / Speck: where the input events come from. With the DVS, a pooling of the
+    /// network input runs on the DVS layer (see [`crate::neuron::DvsPool`]); from the host
+    /// such a network is refused.
+    pub input_source: crate::map::InputSource,
 }
 
 impl Default for RunOptions {
@@ -256,6 +260,7 @@ impl Default for RunOptions {
             decimate: None,
             pass_reload_ps: 0,
             busy_timeline: false,
+            input_source: crate::map::InputSource::Host,
         }
     }
 }
@@ -578,7 +583,7 @@ impl Engine {
         layout: &Layout,
         opts: &RunOptions,
     ) -> Result<Engine, EngineError> {
-        let hw = HwNet::build(chip, net)?;
+        let hw = HwNet::build_for(chip, net, opts.input_source)?;
         let mode_err = |reason: &str| EngineError::Mode {
             chip: chip.name.clone(),
             reason: reason.to_string(),

@@ -873,6 +873,7 @@ fn prepare(
         decimate: o.decimate,
         pass_reload_ps: pass_reload_ps(chip, &placement),
         busy_timeline: o.busy_timeline,
+        input_source: o.input_source,
         ..RunOptions::default()
     };
     let eng = Engine::new(chip, net, &layout, &opts)?;

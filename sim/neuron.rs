@@ -10,6 +10,7 @@
 //! This module knows nothing of timing.
 
 use crate::chip::{ChipSpec, Family};
+use crate::map::InputSource;
 use crate::model::{Network, Neuron, Op, Padding, PoolKind, Shape};
 
 pub mod akida;
@@ -227,8 +228,10 @@ pub struct HwNet {
     pub name: String,
     /// Arithmetic family.
     pub arith: Arith,
-    /// Network input shape.
+    /// Network input shape (what frames hold, before any DVS-layer pooling).
     pub input: Shape,
+    /// DynapCNN with the DVS as input: the DVS layer's pooling of the input events.
+    pub dvs_pool: Option<DvsPool>,
     /// Hardware layers in topological order.
     pub layers: Vec<HwLayer>,
     /// Hardware layers nobody reads: the outputs.
@@ -237,22 +240,24 @@ pub struct HwNet {
     pub input_max: u32,
 }
 
+/// A lone sum / average pooling that reads the network input: on DynapCNN with the DVS as
+/// input it runs on the DVS layer, in front of the first core (see [`DvsPool`]).
+fn is_input_pool(net: &Network, g: &crate::map::Group) -> bool {
+    g.inputs.is_empty()
+        && g.layers.len() == 1
+        && matches!(&net.layers[g.layers[0]].op, Op::Pool(p) if p.kind != PoolKind::Max)
+}
+
 /// Groups model layers into hardware layers (the mapper's grouping, [`crate::map::groups`]:
 /// each weight layer plus the flatten / pool layers folded onto its output path), and
-/// refuses what the engine cannot compute. Returns model indices, weight layer first.
+/// refuses what the engine cannot compute. Returns model indices, weight layer first. A
+/// pooling of the network input is no hardware layer (it is the DVS layer's, see
+/// [`DvsPool`]); [`HwNet::build_for`] decides whether the network may have one.
 pub fn hardware_groups(net: &Network) -> Result<Vec<Vec<usize>>, NeuronError> {
-    let groups = crate::map::groups(net);
+    let mut groups = crate::map::groups(net);
+    groups.retain(|g| !is_input_pool(net, g));
     for g in &groups {
         let first = &net.layers[g.layers[0]];
-        let input_pool = g.inputs.is_empty()
-            && g.layers.len() == 1
-            && matches!(&first.op, Op::Pool(p) if p.kind != PoolKind::Max);
-        if input_pool {
-            return Err(unsupported(
-                &first.name,
-                "pools the network input: the DynapCNN mapper places such a pooling on the DVS layer (`--input-source dvs`, as sinabs does), but the engine does not simulate DVS-layer pooling yet; pool the input before the model instead",
-            ));
-        }
         if !first.has_weights() {
             return Err(unsupported(
                 &first.name,
@@ -272,14 +277,59 @@ pub fn hardware_groups(net: &Network) -> Result<Vec<Vec<usize>>, NeuronError> {
     Ok(groups.into_iter().map(|g| g.layers).collect())
 }
 
+/// The DVS layer's sum pooling (DynapCNN / Speck with the DVS as input): the model's one
+/// sum / average pooling in front of the first weight layer. The DVS layer turns an event
+/// at `(x, y, p)` into one at `(x / kx, y / ky, p)` and drops those past the pooled map
+/// (samna `DVSLayerConfig.pooling`, then the `cut` sinabs 3.1.3 sets to the pooled size:
+/// `DVSLayer.get_config_dict`), so every event passes and counts add, as sinabs's
+/// `SumPool2d` in `DVSLayer.forward` computes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DvsPool {
+    /// Window `[ky, kx]` (= stride).
+    pub kernel: [usize; 2],
+    /// The pooled map the first cores read.
+    pub out: Shape,
+}
+
+impl DvsPool {
+    /// Pools frame counts `data` (C order over `input`) onto [`Self::out`].
+    pub fn apply(&self, input: Shape, data: &[u32]) -> Vec<u32> {
+        let out = self.out;
+        let [ky, kx] = self.kernel;
+        let mut pooled = vec![0u32; out.len()];
+        for c in 0..input.c.min(out.c) {
+            for y in 0..(out.h * ky).min(input.h) {
+                let row = &data[(c * input.h + y) * input.w..][..input.w];
+                let dst = &mut pooled[(c * out.h + y / ky) * out.w..][..out.w];
+                for (x, &v) in row.iter().enumerate().take(out.w * kx) {
+                    dst[x / kx] = dst[x / kx].saturating_add(v);
+                }
+            }
+        }
+        pooled
+    }
+}
+
 impl HwNet {
-    /// Folds and quantises `net` for `chip`'s family.
+    /// Folds and quantises `net` for `chip`'s family, fed from the host.
     pub fn build(chip: &ChipSpec, net: &Network) -> Result<HwNet, NeuronError> {
+        Self::build_for(chip, net, InputSource::Host)
+    }
+
+    /// Folds and quantises `net` for `chip`'s family, fed from `source`: with the DVS, a
+    /// DynapCNN network may start with a sum / average pooling, which the DVS layer runs.
+    pub fn build_for(
+        chip: &ChipSpec,
+        net: &Network,
+        source: InputSource,
+    ) -> Result<HwNet, NeuronError> {
         let arith = match chip.family {
             Family::Dynapcnn(_) => Arith::Dynapcnn,
             Family::Akida(_) => Arith::Akida,
             Family::Loihi(_) => Arith::Loihi,
         };
+        let dvs_pool = dvs_pool(net, arith, source)?;
+        let pool_layer = dvs_pool.map(|(l, _, _)| l);
         let groups = hardware_groups(net)?;
         let mut hw_of = vec![usize::MAX; net.layers.len()];
         for (g, members) in groups.iter().enumerate() {
@@ -291,9 +341,23 @@ impl HwNet {
         for members in &groups {
             let wl = &net.layers[members[0]];
             let name = wl.name.clone();
-            let mut inputs: Vec<usize> = wl.inputs.iter().map(|&j| hw_of[j]).collect();
+            // The DVS layer's pooling is no hardware layer: its reader reads the input.
+            let reads_dvs_pool = pool_layer.is_some_and(|p| wl.inputs.contains(&p));
+            let sources: Vec<usize> = wl
+                .inputs
+                .iter()
+                .copied()
+                .filter(|&j| Some(j) != pool_layer)
+                .collect();
+            if reads_dvs_pool && !sources.is_empty() {
+                return Err(unsupported(
+                    &name,
+                    "sums the DVS layer's pooled events with other layers' spikes",
+                ));
+            }
+            let mut inputs: Vec<usize> = sources.iter().map(|&j| hw_of[j]).collect();
             inputs.dedup();
-            for (&j, &g) in wl.inputs.iter().zip(&inputs) {
+            for (&j, &g) in sources.iter().zip(&inputs) {
                 if groups[g].last() != Some(&j) {
                     return Err(unsupported(
                         &name,
@@ -304,9 +368,16 @@ impl HwNet {
                     ));
                 }
             }
-            let in_shape = match inputs.first() {
-                None => net.input,
-                Some(&g) => {
+            let in_shape = match (inputs.first(), dvs_pool) {
+                (None, Some((_, p, _))) if reads_dvs_pool => p.out,
+                (None, Some(_)) => {
+                    return Err(unsupported(
+                        &name,
+                        "reads the DVS directly while another layer reads it pooled: the DVS layer has one pooling for all its destinations (sinabs 3.1.3: \"DVS layer has destinations with and without pooling\")",
+                    ))
+                }
+                (None, None) => net.input,
+                (Some(&g), _) => {
                     let s: Shape = layers[g].post_shape;
                     if inputs.iter().any(|&o| layers[o].post_shape != s) {
                         return Err(unsupported(&name, "summed inputs have different maps"));
@@ -509,7 +580,13 @@ impl HwNet {
                         }
                         factor = Some(k);
                     }
-                    let factor = factor.unwrap_or(1.0);
+                    // sinabs `consolidate_dvs_pooling` adds the DVS pooling's factor (1 /
+                    // (ky * kx) for AvgPool2d, 1 for SumPool2d) to the first layer's
+                    // `rescale_factors`, as for a pooling between layers.
+                    let factor = match dvs_pool {
+                        Some((_, _, k)) if reads_dvs_pool => k,
+                        _ => factor.unwrap_or(1.0),
+                    };
                     let scaled: Vec<f32> = wt.data.iter().map(|&w| w * factor).collect();
                     let q =
                         dynapcnn::quantize(&scaled, fbias, threshold, min_v, reset, multi_spike)
@@ -698,11 +775,64 @@ impl HwNet {
             name: net.name.clone(),
             arith,
             input: net.input,
+            dvs_pool: dvs_pool.map(|(_, p, _)| p),
             layers,
             outputs,
             input_max: (1u32 << net.input_spec.bits) - 1,
         })
     }
+}
+
+/// The network's pooling of its input, when the DVS layer runs it: `(model layer, the
+/// pooling, the first layer's weight factor)`. Refuses such a pooling where no DVS layer
+/// runs it (from the host, or on Akida / Loihi), as the mappers do, and one the DVS layer
+/// cannot run.
+fn dvs_pool(
+    net: &Network,
+    arith: Arith,
+    source: InputSource,
+) -> Result<Option<(usize, DvsPool, f32)>, NeuronError> {
+    let groups = crate::map::groups(net);
+    let mut found = None;
+    for g in groups.iter().filter(|g| is_input_pool(net, g)) {
+        let l = &net.layers[g.layers[0]];
+        let Op::Pool(p) = &l.op else { continue };
+        if arith != Arith::Dynapcnn || source != InputSource::Dvs {
+            return Err(unsupported(
+                &l.name,
+                "pools the network input: only DynapCNN's DVS layer runs such a pooling (`--input-source dvs`, as sinabs does); from the host no core precedes it",
+            ));
+        }
+        if found.is_some() {
+            return Err(unsupported(
+                &l.name,
+                "a second pooling of the network input: the DVS layer has one pooling for all its destinations",
+            ));
+        }
+        // The DVS layer tiles its pooling windows and pads nothing (samna's
+        // `DVSLayerConfig` has a pooling per axis, an origin and a cut, no stride or
+        // padding; sinabs `extract_pooling_from_module` refuses stride != size).
+        let unpadded = matches!(p.padding, Padding::Explicit([0, 0]));
+        if p.stride != p.kernel || !unpadded {
+            return Err(unsupported(
+                &l.name,
+                format!(
+                    "the DVS layer pools with stride = size and no padding, not size {:?}, stride {:?}, padding {:?}",
+                    p.kernel, p.stride, p.padding
+                ),
+            ));
+        }
+        let factor = match p.kind {
+            PoolKind::Avg => (1.0 / (p.kernel[0] * p.kernel[1]) as f64) as f32,
+            _ => 1.0,
+        };
+        let pool = DvsPool {
+            kernel: p.kernel,
+            out: l.out_shape,
+        };
+        found = Some((g.layers[0], pool, factor));
+    }
+    Ok(found)
 }
 
 /// `act_step` (`which` = 0) or `threshold` (1) of an Akida neuron.

@@ -20,7 +20,7 @@ use super::{Engine, FrameResult, Mode, Stimulus};
 use crate::chip::{ConvSynapses, Family};
 use crate::io::{LayerTrace, StepTrace};
 use crate::neuron::dynapcnn::ROW_SLACK;
-use crate::neuron::{Arith, HwLayer, HwNeuron};
+use crate::neuron::{Arith, HwLayer, HwNet, HwNeuron};
 use crate::report::{CoreStat, FrameStats, LayerStat, LinkStat, SynapseKind};
 #[cfg(test)]
 pub(super) use accumulate::counted_at_send;
@@ -333,7 +333,16 @@ fn mark_period(v: &mut Vec<(Ps, Ps)>, begin: Ps, end: Ps) {
 }
 
 /// The non-zero elements of a frame as `(index, value)` events, values as `arith` reads them.
-fn input_events(arith: Arith, input_max: u32, data: &[u32]) -> Vec<Msg> {
+fn input_events(hw: &HwNet, data: &[u32]) -> Vec<Msg> {
+    let (arith, input_max) = (hw.arith, hw.input_max);
+    let pooled;
+    let data = match &hw.dvs_pool {
+        Some(p) => {
+            pooled = p.apply(hw.input, data);
+            &pooled[..]
+        }
+        None => data,
+    };
     let value = |v: u32| match arith {
         Arith::Dynapcnn => v.min(MAX_COUNT) as i32,
         Arith::Loihi => 1,
@@ -620,12 +629,8 @@ impl<'a> Sim<'a> {
 
     /// Simulates every step of `stimulus`; [`Self::finish_run`] reports.
     fn run_steps(&mut self, stimulus: Stimulus<'_>) {
-        let arith = self.eng.hw.arith;
         let (steps, mut input) = match stimulus {
-            Stimulus::Repeat(f) => (
-                self.eng.steps,
-                input_events(arith, self.eng.hw.input_max, &f.data),
-            ),
+            Stimulus::Repeat(f) => (self.eng.steps, input_events(&self.eng.hw, &f.data)),
             Stimulus::Steps(fs) => (fs.len(), Vec::new()),
         };
         // Per-step input: step t stands for real-time window t of the inference (frame t
@@ -636,7 +641,7 @@ impl<'a> Sim<'a> {
         self.barriers = 0;
         for step in 0..steps {
             if let Stimulus::Steps(fs) = stimulus {
-                input = input_events(arith, self.eng.hw.input_max, &fs[step].data);
+                input = input_events(&self.eng.hw, &fs[step].data);
             }
             let start = now;
             match self.eng.mode {

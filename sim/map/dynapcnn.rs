@@ -11,7 +11,7 @@ use super::{
     ceil_log2, check_support, check_weight_bits, skeleton, Group, InputSource, Placement, Violation,
 };
 use crate::chip::{ChipSpec, Dynapcnn};
-use crate::model::{Network, Op, PoolKind};
+use crate::model::{Network, Op, Padding, PoolKind};
 
 /// A weight layer seen as the convolution a DynapCNN core runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -310,6 +310,21 @@ fn dvs_pooling(
                     format!(
                         "pooling `{pname}` has stride {:?} != size {:?}",
                         pool.stride, pool.kernel
+                    ),
+                ));
+            }
+            // The DVS layer pads nothing: samna's `DVSLayerConfig` has a pooling per axis,
+            // an origin and a cut (sinabs 3.1.3 ignores a pooling's padding; the engine
+            // refuses what it cannot run as the chip would).
+            if !matches!(pool.padding, Padding::Explicit([0, 0])) {
+                v.push(Violation::new(
+                    "pool_padding",
+                    Some(name),
+                    None,
+                    None,
+                    format!(
+                        "DVS-layer pooling `{pname}` has padding {:?}; the DVS layer pads nothing",
+                        pool.padding
                     ),
                 ));
             }

@@ -224,13 +224,18 @@ fn dvs_input_pooling_runs_on_the_dvs_layer() {
     assert!(p.ok, "{:?}", p.violations);
     assert_eq!(placed(&p), vec![(128, 4096, 4, vec![0])]);
     assert!(p.notes.iter().any(|n| n.contains("DVS layer")));
-    // The engine does not simulate DVS-layer pooling yet, and says so.
+    // The engine runs it from the DVS (the pooled 2x32x32 map is what core 0 reads), and
+    // refuses it from the host, as the mapper does.
     let dir = tempdir("dvs-2ch-pool-run");
     let net2 = model::load(&write(&dir, "m.toml", &net(2, sum2))).unwrap();
-    let err = HwNet::build(&chip::load("speck2f").unwrap(), &net2)
-        .unwrap_err()
-        .to_string();
-    assert!(err.contains("DVS-layer pooling"), "{err}");
+    let speck = chip::load("speck2f").unwrap();
+    let hw = HwNet::build_for(&speck, &net2, InputSource::Dvs).unwrap();
+    assert_eq!(hw.layers[0].in_shape, Shape::new(2, 32, 32));
+    let err = HwNet::build(&speck, &net2).unwrap_err().to_string();
+    assert!(
+        err.contains("pools the network input") && err.contains("--input-source dvs"),
+        "{err}"
+    );
     // From the host the pooling has no core: sinabs refuses it (InvalidGraphStructure,
     // "Pooling layers have to be preceded by a spiking layer"), as we do.
     let p = map_toml("host-2ch-pool", &net(2, sum2), InputSource::Host);
@@ -278,6 +283,238 @@ fn dvs_input_pooling_runs_on_the_dvs_layer() {
         InputSource::Dvs,
     );
     assert_eq!(constraints(&p), vec!["unsupported_layer"]);
+}
+
+/// `pooling` (if any) in front of conv 2->4 3x3, then conv 4->2 3x3, both multi-spike IF, on
+/// the DVS-sized input `input`; weights drawn uniform in -0.5..1.0 (the same draws whatever
+/// the pooling, which has no weights), the first conv's scaled by `w1_factor`.
+fn dvs_net(input: Shape, pooling: Option<model::Pool>, w1_factor: f32) -> Network {
+    use crate::nets::network;
+    use rand::RngExt;
+    let mut layers = Vec::new();
+    if let Some(p) = pooling {
+        layers.push(layer("p0", model::Op::Pool(p), model::Neuron::None));
+    }
+    let first = layers.len();
+    layers.push(layer(
+        "c1",
+        conv(4, 3, 1, Padding::Explicit([0, 0])),
+        msif(1.0),
+    ));
+    layers.push(layer(
+        "c2",
+        conv(2, 3, 1, Padding::Explicit([0, 0])),
+        msif(1.0),
+    ));
+    let mut net = network("dvs-pool", input, layers, 7, |_, r| {
+        r.random_range(-0.5..1.0)
+    });
+    for w in &mut net.layers[first].weight.as_mut().unwrap().data {
+        *w *= w1_factor;
+    }
+    net
+}
+
+fn pool_of(kind: PoolKind, k: [usize; 2]) -> model::Pool {
+    model::Pool {
+        kind,
+        kernel: k,
+        stride: k,
+        padding: Padding::Explicit([0, 0]),
+    }
+}
+
+#[test]
+fn dvs_layer_pooling_equals_the_pre_pooled_events() {
+    use neurochip::dense;
+    use neurochip::engine::{DynapRule, Engine, Frame, RunOptions};
+    use neurochip::experiment::layout_of;
+    use rand::{RngExt, SeedableRng};
+    let chip = chip::load("speck2f").unwrap();
+    // 2x17x23 pooled (2, 4): 2x8x5; row 16 and columns 20..23 fall past the pooled map and
+    // are dropped, as the DVS layer's cut drops them.
+    let raw = Shape::new(2, 17, 23);
+    let k = [2, 4];
+    let pooled = Shape::new(2, 8, 5);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let data: Vec<u32> = (0..raw.len())
+        .map(|_| {
+            if rng.random_bool(0.3) {
+                rng.random_range(1..4)
+            } else {
+                0
+            }
+        })
+        .collect();
+    // The pre-pooled events, by hand: each event at (x, y, p) to (x / 4, y / 2, p).
+    let mut by_hand = vec![0u32; pooled.len()];
+    for c in 0..raw.c {
+        for y in 0..raw.h {
+            for x in 0..raw.w {
+                let (py, px) = (y / k[0], x / k[1]);
+                if py < pooled.h && px < pooled.w {
+                    by_hand[(c * pooled.h + py) * pooled.w + px] +=
+                        data[(c * raw.h + y) * raw.w + x];
+                }
+            }
+        }
+    }
+    let dropped: u32 = data.iter().sum::<u32>() - by_hand.iter().sum::<u32>();
+    assert!(
+        dropped > 0,
+        "the cut must drop something for the test to see it"
+    );
+    let raw_frame = Frame::new(raw, data).unwrap();
+    let pooled_frame = Frame::new(pooled, by_hand).unwrap();
+    for rule in [DynapRule::Chip, DynapRule::Sinabs] {
+        let opts = RunOptions {
+            steps: 4,
+            dynapcnn_rule: rule,
+            input_source: InputSource::Dvs,
+            ..RunOptions::default()
+        };
+        // Sum pooling: the weights as they are. Average pooling: sinabs scales the first
+        // conv's weights by 1 / (2 * 4) before discretising (`consolidate_dvs_pooling`).
+        for (kind, factor) in [
+            (PoolKind::Sum, 1.0f32),
+            (PoolKind::Avg, (1.0f64 / 8.0) as f32),
+        ] {
+            let with = dvs_net(raw, Some(pool_of(kind, k)), 1.0);
+            let without = dvs_net(pooled, None, factor);
+            // `map` places it (the pooling on the DVS layer) and `run` runs that placement.
+            let mo = MapOptions {
+                input_source: InputSource::Dvs,
+                ..MapOptions::default()
+            };
+            let p = map::map(&chip, &with, &mo);
+            assert!(p.ok, "{kind:?}: {:?}", p.violations);
+            let eng =
+                Engine::new(&chip, &with, &layout_of(&chip, &with, &p).unwrap(), &opts).unwrap();
+            let q = map::map(&chip, &without, &mo);
+            let reference = Engine::new(
+                &chip,
+                &without,
+                &layout_of(&chip, &without, &q).unwrap(),
+                &opts,
+            )
+            .unwrap();
+            assert_eq!(eng.hw().layers[0].weight, reference.hw().layers[0].weight);
+            assert_eq!(eng.hw().layers[0].neuron, reference.hw().layers[0].neuron);
+            let got = eng.simulate(&raw_frame, true).unwrap();
+            let want = reference.simulate(&pooled_frame, true).unwrap();
+            assert_eq!(got.stats, want.stats, "{rule:?} {kind:?}");
+            assert_eq!(got.traces, want.traces, "{rule:?} {kind:?}");
+            assert!(
+                got.traces.last().unwrap().spikes.iter().any(|&s| s > 0),
+                "{kind:?}: no output activity"
+            );
+            // The dense reference pools the same way.
+            let d = dense::run(eng.hw(), &raw_frame, 4).unwrap();
+            let dw = dense::run(reference.hw(), &pooled_frame, 4).unwrap();
+            assert_eq!(d, dw, "{kind:?}");
+            // A frame of the pooled size is not what this network reads.
+            assert!(eng.simulate(&pooled_frame, false).is_err());
+        }
+    }
+}
+
+#[test]
+fn dvs_layer_average_pooling_scales_the_first_conv_as_sinabs_does() {
+    // sinabs 3.1.3, dvs_input=True: AvgPool2d(4) -> Conv2d(1, 2, 1) [0.3, -0.7] ->
+    // IAFSqueeze(min_v_mem=-1) on 1x8x8: DVSLayer pool (4, 4), weights [55, -128], threshold
+    // 2926, min_v -2926 (the 1/16 in the weights, as for a pooling between layers); with
+    // SumPool2d(4): weights [55, -128], threshold 183.
+    let chip = chip::load("speck2f").unwrap();
+    for (kind, thr) in [(PoolKind::Avg, 2926), (PoolKind::Sum, 183)] {
+        let mut layers = vec![
+            layer(
+                "p0",
+                model::Op::Pool(pool_of(kind, [4, 4])),
+                model::Neuron::None,
+            ),
+            layer("c1", conv(2, 1, 1, Padding::Explicit([0, 0])), msif(1.0)),
+        ];
+        layers[1].inputs = vec![0];
+        let input = Shape::new(1, 8, 8);
+        infer_shapes(&PathBuf::from("hand"), input, &mut layers).unwrap();
+        layers[1].weight = Some(Tensor {
+            shape: vec![2, 1, 1, 1],
+            data: vec![0.3, -0.7],
+        });
+        let net = Network {
+            name: "hand".into(),
+            source: PathBuf::from("hand.toml"),
+            input,
+            input_spec: Default::default(),
+            layers,
+            seed: None,
+            readout: Default::default(),
+        };
+        let hw = HwNet::build_for(&chip, &net, InputSource::Dvs).unwrap();
+        assert_eq!(hw.layers[0].in_shape, Shape::new(1, 2, 2));
+        assert_eq!(hw.layers[0].weight, vec![55, -128], "{kind:?}");
+        let HwNeuron::If(q) = hw.layers[0].neuron else {
+            panic!("not IF")
+        };
+        assert_eq!((q.threshold, q.min_v), (thr, -thr), "{kind:?}");
+    }
+}
+
+#[test]
+fn map_and_run_agree_on_dvs_layer_poolings() {
+    let net = |pools: &str| {
+        format!(
+            "{HEAD}[input]\nshape = [2, 32, 32]\n{pools}\
+             [[layer]]\nname = \"c1\"\nkind = \"conv2d\"\nout_channels = 4\nkernel = 3\nbias = true\n\
+             neuron = {{ kind = \"multi_spike_if\", threshold = 1.0, min_v = -1.0 }}\n"
+        )
+    };
+    let pool = |kind: &str, extra: &str| {
+        format!("[[layer]]\nname = \"p0\"\nkind = \"{kind}\"\nsize = 2\n{extra}")
+    };
+    let speck = chip::load("speck2f").unwrap();
+    // (pooling, DVS accepted, what `map` and the engine name for a refusal)
+    let cases = [
+        (pool("sum_pool", ""), true, ""),
+        (pool("avg_pool", ""), true, ""),
+        (pool("sum_pool", "stride = 1\n"), false, "stride"),
+        (pool("avg_pool", "padding = 1\n"), false, "padding"),
+        (
+            format!(
+                "{}[[layer]]\nname = \"p1\"\nkind = \"sum_pool\"\nsize = 2\n",
+                pool("sum_pool", "")
+            ),
+            false,
+            "",
+        ),
+    ];
+    for (i, (pools, dvs_ok, why)) in cases.iter().enumerate() {
+        let dir = tempdir(&format!("dvs-agree-{i}"));
+        let m = model::load(&write(&dir, "m.toml", &net(pools))).unwrap();
+        for source in [InputSource::Dvs, InputSource::Host] {
+            let p = map::map(
+                &speck,
+                &m,
+                &MapOptions {
+                    input_source: source,
+                    ..MapOptions::default()
+                },
+            );
+            let hw = HwNet::build_for(&speck, &m, source);
+            let want = *dvs_ok && source == InputSource::Dvs;
+            assert_eq!(p.ok, want, "case {i} {source:?}: {:?}", p.violations);
+            assert_eq!(hw.is_ok(), want, "case {i} {source:?}: {:?}", hw.err());
+            if !want && source == InputSource::Dvs && !why.is_empty() {
+                assert!(
+                    p.violations.iter().any(|v| v.constraint.contains(why)),
+                    "case {i}: {:?}",
+                    p.violations
+                );
+                let err = hw.unwrap_err().to_string();
+                assert!(err.contains(why) && err.contains("`p0`"), "case {i}: {err}");
+            }
+        }
+    }
 }
 
 #[test]
