@@ -959,27 +959,40 @@ fn cnp_tap_bits8(k: usize, wb: u32) -> u64 {
 
 /// How many NPs one filter block of a CNP layer is split over spatially: the fewest parts
 /// `n_h x n_w` (akida's first dimension, our `h`, in at most `cnp_max_width` rows; the second
-/// in at most `cnp_max_height` columns) whose largest part, with the `k - 1` rows or columns
-/// of overlap a split axis needs and its rows rounded up to an even count, fits the NP's
-/// input SRAM at `bits` per value; among equally many, the fewest column parts. Probed on
-/// the akida 2.19.3 virtual AKD1000 (spatial partitions of mapped layers): 100x100x64 at 3x3
-/// and 4 bits -> 10 x 1 parts of 10 rows, 100x100x256 -> 10 x 4, 16x200x256 -> 1 x 11,
-/// 64x64x8 -> 2 x 1, 32x1000x8 -> 1 x 4; at 1x1 over 100 columns of 64 channels a part
-/// takes at most 12 rows (13 rows round to 14, 44,800 B; a 9-row input is reported as 10
-/// rows), and 38 rows split 4 x 1 (10 + 10 + 10 + 8), not 2 x 2. The even rows and the tie
-/// rule moved the NP count to the vendor's on 65 of 75 and 65 of 73 random layers (two
-/// samples, 8..160 x 8..300 x 8..256, kernels 1..7, 1..4 bits) from 59 and 62; the rest
-/// (the vendor takes more parts than this SRAM model needs) are not explained yet.
-/// Returns the NP count and the input bytes of the largest part (for the memory budget).
+/// in at most `cnp_max_height` columns) whose largest part fits the NP's input SRAM; among
+/// equally many, the fewest column parts. A part on a split axis takes `(k - 1) / 2` extra
+/// rows or columns per inner edge: `(k - 1) / 2` when the axis is cut in two, `k - 1` when it
+/// is cut in three or more (a middle part has two inner edges). A part is stored column by
+/// column: per column, each channel's rows packed into whole bytes, `ceil(rows * bits / 8)`,
+/// and the channels of a column rounded up to 4 B; so `cols * roundup4(c * ceil(rows * bits
+/// / 8))` bytes. Probed on akida 2.19.3, virtual AKD1000 (`mem_info.input_size` and the
+/// spatial partitions of single `Conv2D` layers over `InputData`): 8 channels x 10 columns
+/// take 80 B for 1..8 rows at 1 bit and 160 B for 9..16, 80 B per 2 rows at 4 bits; 10 x 10
+/// at 4 bits takes 80, 120, 160, 200, 280, 360, 480 B for 1, 2, 3, 4, 5, 7, 9 channels
+/// (1 bit: 40 B for 1 or 2 channels); 64 x 24 x 100 at 3x3 splits into 2 x 50 columns, each
+/// taking 51 columns. 256 x 89 x 296 at 1 bit, 1x1 -> 12 x 2 parts of 8 rows (24 NPs; a
+/// bit-for-bit `rows x cols x c x bits` model found 20). The rule matched the vendor's exact
+/// split on 120 of 120 random layers it was written from and on 120 of 120 held out
+/// (8..160 x 8..300 x 3..300 channels, kernels 1..7, 1..4 bits), and on 60 of 60 separable
+/// and stride-2 layers; the previous `rows x cols x c x bits` model with even rows and `k - 1`
+/// halo matched the NP count on 105 and 105 of them. Returns the NP count and the input bytes
+/// of the largest part (for the memory budget).
 fn spatial_split(a: &Akida, s: crate::model::Shape, k: usize, bits: u32) -> (usize, u64) {
     let min_h = s.h.div_ceil(a.cnp_max_width.max(1)).max(1);
     let min_w = s.w.div_ceil(a.cnp_max_height.max(1)).max(1);
+    let part = |len: usize, n: usize| {
+        let halo = match n {
+            0 | 1 => 0,
+            2 => k.saturating_sub(1) / 2,
+            _ => k.saturating_sub(1),
+        };
+        len.div_ceil(n.max(1)) + halo
+    };
     let part_bytes = |nh: usize, nw: usize| {
-        let halo = |n: usize| if n > 1 { k - 1 } else { 0 };
-        let rows = s.h.div_ceil(nh) + halo(nh);
-        let rows = rows + rows % 2;
-        let cols = s.w.div_ceil(nw) + halo(nw);
-        (rows * cols * s.c * bits as usize).div_ceil(8) as u64
+        let rows = part(s.h, nh);
+        let cols = part(s.w, nw);
+        let column = (s.c * (rows * bits as usize).div_ceil(8)).next_multiple_of(4);
+        (cols * column) as u64
     };
     let Some(sram) = a.np_input_memory_bytes else {
         return (min_h * min_w, part_bytes(min_h, min_w));

@@ -789,6 +789,79 @@ fn spatial_parts_take_an_even_number_of_rows() {
 }
 
 #[test]
+fn spatial_parts_pack_each_channels_rows_into_bytes() {
+    // Probed on akida 2.19.3, virtual AKD1000, InputData -> Conv2D (8 filters, `same`),
+    // Minimal: NP count of the layer. A part's column holds each channel's rows packed into
+    // whole bytes (8 rows a byte at 1 bit), so 1-bit layers split more than a bit-exact model
+    // says (256 x 89 x 296: 24 NPs, 12 x 2 parts of 8 rows; that model gave 20), and a 2-way
+    // cut adds (k - 1) / 2 halo, not k - 1, so some 3x3..7x7 layers split less (128 x 58 x 273
+    // at 3x3, 4 bits: 28, that model gave 30).
+    for (c, h, w, k, bits, nps) in [
+        (256, 89, 296, 1, 1, 24),
+        (256, 16, 100, 1, 1, 2),
+        (256, 32, 100, 1, 1, 3),
+        (256, 33, 100, 1, 1, 4),
+        (192, 40, 100, 1, 1, 3),
+        (384, 40, 100, 1, 1, 5),
+        (128, 106, 285, 1, 1, 14),
+        (64, 99, 206, 7, 1, 6),
+        (128, 58, 273, 3, 4, 28),
+        (144, 51, 65, 7, 4, 10),
+        (198, 61, 163, 3, 4, 30),
+        (256, 102, 47, 3, 2, 10),
+        (64, 20, 100, 3, 4, 2),
+        (64, 24, 100, 3, 4, 2),
+        (64, 28, 100, 3, 4, 3),
+        (64, 24, 100, 3, 2, 1),
+        (64, 26, 100, 3, 2, 2),
+    ] {
+        let p = probe(
+            &format!("spb-{c}-{h}-{w}-{k}-{bits}"),
+            (c, h, w, bits, false),
+            &[("conv", 8, k, 1, "same", "", 4, 4)],
+            AkidaMode::Minimal,
+        );
+        assert!(p.ok, "{c}x{h}x{w}: {:?}", p.violations);
+        assert_eq!(
+            nps_of(&p, "l0"),
+            nps,
+            "{c} x {h} x {w}, {k}x{k}, {bits} bits"
+        );
+    }
+    // The vendor's `mem_info.input_size` where the rows are not cut (one part, or parts of
+    // whole columns): 10 x 10 over 1, 2, 3, 5, 9 channels at 4 bits (a column's channels
+    // round up to 4 B), 8 x 10 x 10 at 1 and 2 bits, and 64 x 24 x 100 at 3x3 in two parts of
+    // 50 columns plus one of halo.
+    let input_bytes = |c: usize, h: usize, w: usize, k: usize, bits: u32| {
+        let p = probe(
+            &format!("spi-{c}-{h}-{w}-{k}-{bits}"),
+            (c, h, w, bits, false),
+            &[("conv", 8, k, 1, "same", "", 4, 4)],
+            AkidaMode::Minimal,
+        );
+        let l = p.layers.iter().find(|l| l.name == "l0").unwrap();
+        l.np_input_bytes
+    };
+    for (c, h, w, k, bits, bytes) in [
+        (1, 10, 10, 1, 4, 80),
+        (2, 10, 10, 1, 4, 120),
+        (3, 10, 10, 1, 4, 160),
+        (5, 10, 10, 1, 4, 280),
+        (9, 10, 10, 1, 4, 480),
+        (8, 10, 10, 1, 1, 160),
+        (8, 8, 10, 1, 1, 80),
+        (8, 10, 10, 1, 2, 240),
+        (64, 24, 100, 3, 4, 39_168),
+    ] {
+        assert_eq!(
+            input_bytes(c, h, w, k, bits),
+            Some(bytes),
+            "{c} x {h} x {w}, {k}x{k}, {bits} bits"
+        );
+    }
+}
+
+#[test]
 fn a_multi_pass_chip_does_not_reuse_its_fnp2_in_a_later_pass() {
     // Vendor, AKD1500 (one FNP2), Minimal, InputData 1x1x64 at 4 bits: two FullyConnected
     // layers of 2000 units (FNP2 each) are refused with hw_only=True ("Not enough hardware
