@@ -1013,27 +1013,54 @@ fn spatial_split(a: &Akida, s: crate::model::Shape, k: usize, bits: u32) -> (usi
 }
 
 /// SRAM bytes `f` filters of a separable layer (depthwise `k x k` over `cin` channels, then
-/// pointwise `cin -> f`) take on one CNP, in 50-bit words of 48 data bits per input channel,
-/// as the akida 2.19.3 engine reports them (`mem_info.weight_size` of `SeparableConvolutional`
-/// layers probed at 64, 256 and 1024 channels for every filter count 1..80, and 150..204 at
-/// 256; the layout itself is not published). At 4 bits: the depthwise kernel takes 1, 3 or 7
-/// words (3x3, 5x5, 7x7), the pointwise weights 32 bits per group of 8 filters plus 16 bits
-/// for a last partial group, rounded up to words. So 1024 channels fit 64 filters per NP
-/// (65 need 8 words per channel, more than the 7 that 44,800 B hold), 512 fit 152. Checked
-/// against every probed 4-bit size at 8, 16, 64, 256 and 1024 channels; the vendor reports
-/// 25 B more at 100 channels and has a floor of 63 B at 2 channels. ASSUMPTION for 1 and 2
-/// bits: the same packing at the width's share of a word, which does NOT reproduce the
-/// vendor's 2-bit sizes (it packs two channels' depthwise kernels per word there).
+/// pointwise `cin -> f`) take on one CNP, in 50-bit words of 48 data bits, as the akida
+/// 2.19.3 engine reports them (`mem_info.weight_size` of `SeparableConvolutional` layers;
+/// the layout itself is not published). The depthwise kernels of all channels take
+/// [`depthwise_half_words`] each, rounded up to a whole number of words and then to a
+/// multiple of 8 words; each channel's pointwise weights take [`pointwise_words`]. At 4 bits
+/// and 3x3 that is 1 word a channel plus the pointwise words, so 1024 channels fit 64
+/// filters per NP (65 need 8 words per channel, more than the 7 that 44,800 B hold) and 512
+/// fit 152. The round-up to 8 words explains the vendor's 63 B floor at 2 channels and its
+/// extra 25 B at 100 channels. 4-bit sizes were probed at 64, 256 and 1024 channels for every
+/// filter count 1..80 and at 150..204 filters over 256 channels. 2-bit sizes (re-probed
+/// on akida 2.19.3, virtual AKD1000) cover 256 channels x 1..80 filters at 3x3/5x5/7x7, and
+/// 1..256 channels at 8 filters: 3x3 takes half a word a channel (64 channels: 600 B, 65:
+/// 657 B). The rule matched 300 of 300 random layers (1..300 channels, 1..200 filters, 2 and
+/// 4 bits, 3x3..7x7, the per-NP filter share where a layer splits).
 pub fn separable_weight_bytes(cin: usize, k: usize, wb: u32, f: usize) -> u64 {
-    (cin as u64 * (depthwise_words(k, wb) + pointwise_words(f, wb)) * 50).div_ceil(8)
+    let dw = (cin as u64 * depthwise_half_words(k, wb))
+        .div_ceil(2)
+        .next_multiple_of(8);
+    ((dw + cin as u64 * pointwise_words(f, wb)) * 50).div_ceil(8)
+}
+
+/// Half words one input channel's depthwise `k x k` kernel takes in a separable layer's
+/// weight SRAM ([`separable_weight_bytes`]), probed on akida 2.19.3: at 4 bits 2, 6, 14
+/// (3x3, 5x5, 7x7), at 2 bits 1, 2, 6. 1-bit separable layers are refused (`weight_bits`);
+/// ASSUMPTION: 1 bit takes the 2-bit size and 3 bits the 4-bit one, and kernels between
+/// the probed ones the next probed size up.
+pub fn depthwise_half_words(k: usize, wb: u32) -> u64 {
+    let col = usize::from(wb >= 3);
+    let row: [u64; 2] = match k {
+        0..=3 => [1, 2],
+        4..=5 => [2, 6],
+        6..=7 => [6, 14],
+        // Beyond 7x7 (refused by the kernel rule anyway): scale the 7x7 size by the taps.
+        _ => {
+            let s = (k * k).div_ceil(49) as u64;
+            [6 * s, 14 * s]
+        }
+    };
+    row[col]
 }
 
 /// Data bits of one NP weight SRAM word: 48 of every 50 ([vd], the FNP3 and separable
 /// layouts above).
 pub const WORD_DATA_BITS: u64 = 48;
 
-/// Words one input channel's depthwise `k x k` kernel takes in a separable layer
-/// ([`separable_weight_bytes`]).
+/// Words one input channel's depthwise `k x k` kernel is read in per event by the cost model
+/// (`engine::akida_cost`); at 4 bits the same as its SRAM share. At 2 bits the SRAM packs
+/// tighter ([`depthwise_half_words`]); the per-event read cost at 2 bits is not probed.
 pub fn depthwise_words(k: usize, wb: u32) -> u64 {
     let wb = wb.clamp(1, 4) as u64;
     match (k, wb) {
@@ -1045,12 +1072,17 @@ pub fn depthwise_words(k: usize, wb: u32) -> u64 {
 }
 
 /// Words one input channel's pointwise weights to `f` filters take in a separable layer:
-/// 32 bits per group of 8 filters at 4 bits, 16 for a last partial group
-/// ([`separable_weight_bytes`]).
+/// `8 * wb` bits per group of 8 filters, plus 16 bits for a last partial group at 4 bits and
+/// 32 at 2 bits (both probed on akida 2.19.3: at 2 bits 9..15 filters take 2 words, 16 and
+/// 24 one; [`separable_weight_bytes`]). ASSUMPTION: `4 * wb` bits at 1 and 3 bits.
 pub fn pointwise_words(f: usize, wb: u32) -> u64 {
     let wb = wb.clamp(1, 4) as u64;
     let groups = f.div_ceil(8) as u64;
-    let partial = if f.is_multiple_of(8) { 0 } else { 4 * wb };
+    let partial = match (f.is_multiple_of(8), wb) {
+        (true, _) => 0,
+        (false, 2) => 32,
+        (false, _) => 4 * wb,
+    };
     (groups * 8 * wb + partial).div_ceil(WORD_DATA_BITS)
 }
 

@@ -641,6 +641,61 @@ fn separable_weights_are_two_or_four_bits() {
 }
 
 #[test]
+fn separable_weight_memory_matches_the_vendor_at_two_and_four_bits() {
+    use neurochip::map::akida::separable_weight_bytes;
+    // Probed on akida 2.19.3, virtual AKD1000: `mem_info.weight_size` of one
+    // SeparableConvolutional layer on one NP (cin, k, weight bits, filters, bytes). At 2 bits
+    // a 3x3 kernel takes half a word a channel, 5x5 one word, 7x7 three; the depthwise part
+    // rounds up to 8 words (1, 2, 65 channels), and a partial group of 8 filters costs 32 bits
+    // at 2 bits (9 filters: 4,000 B, 16: 2,400 B).
+    for (cin, k, wb, f, bytes) in [
+        (256, 3, 2, 8, 2_400),
+        (256, 3, 2, 9, 4_000),
+        (256, 3, 2, 16, 2_400),
+        (256, 3, 2, 64, 5_600),
+        (256, 5, 2, 8, 3_200),
+        (256, 7, 2, 8, 6_400),
+        (1, 3, 2, 8, 57),
+        (2, 3, 2, 8, 63),
+        (65, 3, 2, 8, 657),
+        (100, 3, 2, 8, 975),
+        (3, 7, 2, 8, 119),
+        (63, 5, 2, 8, 794),
+        (1024, 3, 2, 144, 41_600),
+        (256, 3, 4, 8, 3_200),
+        (2, 3, 4, 8, 63),
+        (60, 3, 4, 8, 775),
+        (65, 3, 4, 8, 857),
+        (100, 3, 4, 8, 1_275),
+        (256, 7, 4, 8, 12_800),
+    ] {
+        assert_eq!(
+            separable_weight_bytes(cin, k, wb, f),
+            bytes,
+            "{cin} channels, {k}x{k}, {wb} bits, {f} filters"
+        );
+    }
+    // The mapper: 1024 channels at 2 bits (vendor NP counts). 3x3: 144 filters on one NP, 130
+    // and 145 on two; 5x5: 144 on one (the old per-channel packing needed two), 145 on two.
+    for (k, f, nps) in [
+        (3, 130, 2),
+        (3, 144, 1),
+        (3, 145, 2),
+        (5, 144, 1),
+        (5, 145, 2),
+    ] {
+        let p = probe(
+            &format!("sep2-{k}-{f}"),
+            (1024, 8, 8, 4, false),
+            &[("sep", f, k, 1, "same", "", 2, 4)],
+            AkidaMode::Minimal,
+        );
+        assert!(p.ok, "{k}x{k}, {f}: {:?}", p.violations);
+        assert_eq!(nps_of(&p, "l0"), nps, "{k}x{k}, {f} filters");
+    }
+}
+
+#[test]
 fn global_average_pooling_needs_a_convolution_output_three_wide() {
     // Vendor, InputData (8 channels) -> conv or separable 3x3 + global average pooling ->
     // FC 4: "When using Global Average Pooling, the output of the convolution must have at
