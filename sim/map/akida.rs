@@ -959,27 +959,40 @@ fn cnp_tap_bits8(k: usize, wb: u32) -> u64 {
 
 /// How many NPs one filter block of a CNP layer is split over spatially: the fewest parts
 /// `n_h x n_w` (akida's first dimension, our `h`, in at most `cnp_max_width` rows; the second
-/// in at most `cnp_max_height` columns) whose largest part, with the `k - 1` rows or columns
-/// of overlap a split axis needs and its rows rounded up to an even count, fits the NP's
-/// input SRAM at `bits` per value; among equally many, the fewest column parts. Probed on
-/// the akida 2.19.3 virtual AKD1000 (spatial partitions of mapped layers): 100x100x64 at 3x3
-/// and 4 bits -> 10 x 1 parts of 10 rows, 100x100x256 -> 10 x 4, 16x200x256 -> 1 x 11,
-/// 64x64x8 -> 2 x 1, 32x1000x8 -> 1 x 4; at 1x1 over 100 columns of 64 channels a part
-/// takes at most 12 rows (13 rows round to 14, 44,800 B; a 9-row input is reported as 10
-/// rows), and 38 rows split 4 x 1 (10 + 10 + 10 + 8), not 2 x 2. The even rows and the tie
-/// rule moved the NP count to the vendor's on 65 of 75 and 65 of 73 random layers (two
-/// samples, 8..160 x 8..300 x 8..256, kernels 1..7, 1..4 bits) from 59 and 62; the rest
-/// (the vendor takes more parts than this SRAM model needs) are not explained yet.
-/// Returns the NP count and the input bytes of the largest part (for the memory budget).
+/// in at most `cnp_max_height` columns) whose largest part fits the NP's input SRAM; among
+/// equally many, the fewest column parts. A part on a split axis takes `(k - 1) / 2` extra
+/// rows or columns per inner edge: `(k - 1) / 2` when the axis is cut in two, `k - 1` when it
+/// is cut in three or more (a middle part has two inner edges). A part is stored column by
+/// column: per column, each channel's rows packed into whole bytes, `ceil(rows * bits / 8)`,
+/// and the channels of a column rounded up to 4 B; so `cols * roundup4(c * ceil(rows * bits
+/// / 8))` bytes. Probed on akida 2.19.3, virtual AKD1000 (`mem_info.input_size` and the
+/// spatial partitions of single `Conv2D` layers over `InputData`): 8 channels x 10 columns
+/// take 80 B for 1..8 rows at 1 bit and 160 B for 9..16, 80 B per 2 rows at 4 bits; 10 x 10
+/// at 4 bits takes 80, 120, 160, 200, 280, 360, 480 B for 1, 2, 3, 4, 5, 7, 9 channels
+/// (1 bit: 40 B for 1 or 2 channels); 64 x 24 x 100 at 3x3 splits into 2 x 50 columns, each
+/// taking 51 columns. 256 x 89 x 296 at 1 bit, 1x1 -> 12 x 2 parts of 8 rows (24 NPs; a
+/// bit-for-bit `rows x cols x c x bits` model found 20). The rule matched the vendor's exact
+/// split on 120 of 120 random layers it was written from and on 120 of 120 held out
+/// (8..160 x 8..300 x 3..300 channels, kernels 1..7, 1..4 bits), and on 60 of 60 separable
+/// and stride-2 layers; the previous `rows x cols x c x bits` model with even rows and `k - 1`
+/// halo matched the NP count on 105 and 105 of them. Returns the NP count and the input bytes
+/// of the largest part (for the memory budget).
 fn spatial_split(a: &Akida, s: crate::model::Shape, k: usize, bits: u32) -> (usize, u64) {
     let min_h = s.h.div_ceil(a.cnp_max_width.max(1)).max(1);
     let min_w = s.w.div_ceil(a.cnp_max_height.max(1)).max(1);
+    let part = |len: usize, n: usize| {
+        let halo = match n {
+            0 | 1 => 0,
+            2 => k.saturating_sub(1) / 2,
+            _ => k.saturating_sub(1),
+        };
+        len.div_ceil(n.max(1)) + halo
+    };
     let part_bytes = |nh: usize, nw: usize| {
-        let halo = |n: usize| if n > 1 { k - 1 } else { 0 };
-        let rows = s.h.div_ceil(nh) + halo(nh);
-        let rows = rows + rows % 2;
-        let cols = s.w.div_ceil(nw) + halo(nw);
-        (rows * cols * s.c * bits as usize).div_ceil(8) as u64
+        let rows = part(s.h, nh);
+        let cols = part(s.w, nw);
+        let column = (s.c * (rows * bits as usize).div_ceil(8)).next_multiple_of(4);
+        (cols * column) as u64
     };
     let Some(sram) = a.np_input_memory_bytes else {
         return (min_h * min_w, part_bytes(min_h, min_w));
@@ -1000,27 +1013,54 @@ fn spatial_split(a: &Akida, s: crate::model::Shape, k: usize, bits: u32) -> (usi
 }
 
 /// SRAM bytes `f` filters of a separable layer (depthwise `k x k` over `cin` channels, then
-/// pointwise `cin -> f`) take on one CNP, in 50-bit words of 48 data bits per input channel,
-/// as the akida 2.19.3 engine reports them (`mem_info.weight_size` of `SeparableConvolutional`
-/// layers probed at 64, 256 and 1024 channels for every filter count 1..80, and 150..204 at
-/// 256; the layout itself is not published). At 4 bits: the depthwise kernel takes 1, 3 or 7
-/// words (3x3, 5x5, 7x7), the pointwise weights 32 bits per group of 8 filters plus 16 bits
-/// for a last partial group, rounded up to words. So 1024 channels fit 64 filters per NP
-/// (65 need 8 words per channel, more than the 7 that 44,800 B hold), 512 fit 152. Checked
-/// against every probed 4-bit size at 8, 16, 64, 256 and 1024 channels; the vendor reports
-/// 25 B more at 100 channels and has a floor of 63 B at 2 channels. ASSUMPTION for 1 and 2
-/// bits: the same packing at the width's share of a word, which does NOT reproduce the
-/// vendor's 2-bit sizes (it packs two channels' depthwise kernels per word there).
+/// pointwise `cin -> f`) take on one CNP, in 50-bit words of 48 data bits, as the akida
+/// 2.19.3 engine reports them (`mem_info.weight_size` of `SeparableConvolutional` layers;
+/// the layout itself is not published). The depthwise kernels of all channels take
+/// [`depthwise_half_words`] each, rounded up to a whole number of words and then to a
+/// multiple of 8 words; each channel's pointwise weights take [`pointwise_words`]. At 4 bits
+/// and 3x3 that is 1 word a channel plus the pointwise words, so 1024 channels fit 64
+/// filters per NP (65 need 8 words per channel, more than the 7 that 44,800 B hold) and 512
+/// fit 152. The round-up to 8 words explains the vendor's 63 B floor at 2 channels and its
+/// extra 25 B at 100 channels. 4-bit sizes were probed at 64, 256 and 1024 channels for every
+/// filter count 1..80 and at 150..204 filters over 256 channels. 2-bit sizes (re-probed
+/// on akida 2.19.3, virtual AKD1000) cover 256 channels x 1..80 filters at 3x3/5x5/7x7, and
+/// 1..256 channels at 8 filters: 3x3 takes half a word a channel (64 channels: 600 B, 65:
+/// 657 B). The rule matched 300 of 300 random layers (1..300 channels, 1..200 filters, 2 and
+/// 4 bits, 3x3..7x7, the per-NP filter share where a layer splits).
 pub fn separable_weight_bytes(cin: usize, k: usize, wb: u32, f: usize) -> u64 {
-    (cin as u64 * (depthwise_words(k, wb) + pointwise_words(f, wb)) * 50).div_ceil(8)
+    let dw = (cin as u64 * depthwise_half_words(k, wb))
+        .div_ceil(2)
+        .next_multiple_of(8);
+    ((dw + cin as u64 * pointwise_words(f, wb)) * 50).div_ceil(8)
+}
+
+/// Half words one input channel's depthwise `k x k` kernel takes in a separable layer's
+/// weight SRAM ([`separable_weight_bytes`]), probed on akida 2.19.3: at 4 bits 2, 6, 14
+/// (3x3, 5x5, 7x7), at 2 bits 1, 2, 6. 1-bit separable layers are refused (`weight_bits`);
+/// ASSUMPTION: 1 bit takes the 2-bit size and 3 bits the 4-bit one, and kernels between
+/// the probed ones the next probed size up.
+pub fn depthwise_half_words(k: usize, wb: u32) -> u64 {
+    let col = usize::from(wb >= 3);
+    let row: [u64; 2] = match k {
+        0..=3 => [1, 2],
+        4..=5 => [2, 6],
+        6..=7 => [6, 14],
+        // Beyond 7x7 (refused by the kernel rule anyway): scale the 7x7 size by the taps.
+        _ => {
+            let s = (k * k).div_ceil(49) as u64;
+            [6 * s, 14 * s]
+        }
+    };
+    row[col]
 }
 
 /// Data bits of one NP weight SRAM word: 48 of every 50 ([vd], the FNP3 and separable
 /// layouts above).
 pub const WORD_DATA_BITS: u64 = 48;
 
-/// Words one input channel's depthwise `k x k` kernel takes in a separable layer
-/// ([`separable_weight_bytes`]).
+/// Words one input channel's depthwise `k x k` kernel is read in per event by the cost model
+/// (`engine::akida_cost`); at 4 bits the same as its SRAM share. At 2 bits the SRAM packs
+/// tighter ([`depthwise_half_words`]); the per-event read cost at 2 bits is not probed.
 pub fn depthwise_words(k: usize, wb: u32) -> u64 {
     let wb = wb.clamp(1, 4) as u64;
     match (k, wb) {
@@ -1032,12 +1072,17 @@ pub fn depthwise_words(k: usize, wb: u32) -> u64 {
 }
 
 /// Words one input channel's pointwise weights to `f` filters take in a separable layer:
-/// 32 bits per group of 8 filters at 4 bits, 16 for a last partial group
-/// ([`separable_weight_bytes`]).
+/// `8 * wb` bits per group of 8 filters, plus 16 bits for a last partial group at 4 bits and
+/// 32 at 2 bits (both probed on akida 2.19.3: at 2 bits 9..15 filters take 2 words, 16 and
+/// 24 one; [`separable_weight_bytes`]). ASSUMPTION: `4 * wb` bits at 1 and 3 bits.
 pub fn pointwise_words(f: usize, wb: u32) -> u64 {
     let wb = wb.clamp(1, 4) as u64;
     let groups = f.div_ceil(8) as u64;
-    let partial = if f.is_multiple_of(8) { 0 } else { 4 * wb };
+    let partial = match (f.is_multiple_of(8), wb) {
+        (true, _) => 0,
+        (false, 2) => 32,
+        (false, _) => 4 * wb,
+    };
     (groups * 8 * wb + partial).div_ceil(WORD_DATA_BITS)
 }
 

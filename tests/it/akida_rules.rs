@@ -641,6 +641,61 @@ fn separable_weights_are_two_or_four_bits() {
 }
 
 #[test]
+fn separable_weight_memory_matches_the_vendor_at_two_and_four_bits() {
+    use neurochip::map::akida::separable_weight_bytes;
+    // Probed on akida 2.19.3, virtual AKD1000: `mem_info.weight_size` of one
+    // SeparableConvolutional layer on one NP (cin, k, weight bits, filters, bytes). At 2 bits
+    // a 3x3 kernel takes half a word a channel, 5x5 one word, 7x7 three; the depthwise part
+    // rounds up to 8 words (1, 2, 65 channels), and a partial group of 8 filters costs 32 bits
+    // at 2 bits (9 filters: 4,000 B, 16: 2,400 B).
+    for (cin, k, wb, f, bytes) in [
+        (256, 3, 2, 8, 2_400),
+        (256, 3, 2, 9, 4_000),
+        (256, 3, 2, 16, 2_400),
+        (256, 3, 2, 64, 5_600),
+        (256, 5, 2, 8, 3_200),
+        (256, 7, 2, 8, 6_400),
+        (1, 3, 2, 8, 57),
+        (2, 3, 2, 8, 63),
+        (65, 3, 2, 8, 657),
+        (100, 3, 2, 8, 975),
+        (3, 7, 2, 8, 119),
+        (63, 5, 2, 8, 794),
+        (1024, 3, 2, 144, 41_600),
+        (256, 3, 4, 8, 3_200),
+        (2, 3, 4, 8, 63),
+        (60, 3, 4, 8, 775),
+        (65, 3, 4, 8, 857),
+        (100, 3, 4, 8, 1_275),
+        (256, 7, 4, 8, 12_800),
+    ] {
+        assert_eq!(
+            separable_weight_bytes(cin, k, wb, f),
+            bytes,
+            "{cin} channels, {k}x{k}, {wb} bits, {f} filters"
+        );
+    }
+    // The mapper: 1024 channels at 2 bits (vendor NP counts). 3x3: 144 filters on one NP, 130
+    // and 145 on two; 5x5: 144 on one (the old per-channel packing needed two), 145 on two.
+    for (k, f, nps) in [
+        (3, 130, 2),
+        (3, 144, 1),
+        (3, 145, 2),
+        (5, 144, 1),
+        (5, 145, 2),
+    ] {
+        let p = probe(
+            &format!("sep2-{k}-{f}"),
+            (1024, 8, 8, 4, false),
+            &[("sep", f, k, 1, "same", "", 2, 4)],
+            AkidaMode::Minimal,
+        );
+        assert!(p.ok, "{k}x{k}, {f}: {:?}", p.violations);
+        assert_eq!(nps_of(&p, "l0"), nps, "{k}x{k}, {f} filters");
+    }
+}
+
+#[test]
 fn global_average_pooling_needs_a_convolution_output_three_wide() {
     // Vendor, InputData (8 channels) -> conv or separable 3x3 + global average pooling ->
     // FC 4: "When using Global Average Pooling, the output of the convolution must have at
@@ -785,6 +840,79 @@ fn spatial_parts_take_an_even_number_of_rows() {
         );
         assert!(p.ok, "{c}x{h}x{w}: {:?}", p.violations);
         assert_eq!(nps_of(&p, "l0"), nps, "{c} x {h} x {w}, {k}x{k}");
+    }
+}
+
+#[test]
+fn spatial_parts_pack_each_channels_rows_into_bytes() {
+    // Probed on akida 2.19.3, virtual AKD1000, InputData -> Conv2D (8 filters, `same`),
+    // Minimal: NP count of the layer. A part's column holds each channel's rows packed into
+    // whole bytes (8 rows a byte at 1 bit), so 1-bit layers split more than a bit-exact model
+    // says (256 x 89 x 296: 24 NPs, 12 x 2 parts of 8 rows; that model gave 20), and a 2-way
+    // cut adds (k - 1) / 2 halo, not k - 1, so some 3x3..7x7 layers split less (128 x 58 x 273
+    // at 3x3, 4 bits: 28, that model gave 30).
+    for (c, h, w, k, bits, nps) in [
+        (256, 89, 296, 1, 1, 24),
+        (256, 16, 100, 1, 1, 2),
+        (256, 32, 100, 1, 1, 3),
+        (256, 33, 100, 1, 1, 4),
+        (192, 40, 100, 1, 1, 3),
+        (384, 40, 100, 1, 1, 5),
+        (128, 106, 285, 1, 1, 14),
+        (64, 99, 206, 7, 1, 6),
+        (128, 58, 273, 3, 4, 28),
+        (144, 51, 65, 7, 4, 10),
+        (198, 61, 163, 3, 4, 30),
+        (256, 102, 47, 3, 2, 10),
+        (64, 20, 100, 3, 4, 2),
+        (64, 24, 100, 3, 4, 2),
+        (64, 28, 100, 3, 4, 3),
+        (64, 24, 100, 3, 2, 1),
+        (64, 26, 100, 3, 2, 2),
+    ] {
+        let p = probe(
+            &format!("spb-{c}-{h}-{w}-{k}-{bits}"),
+            (c, h, w, bits, false),
+            &[("conv", 8, k, 1, "same", "", 4, 4)],
+            AkidaMode::Minimal,
+        );
+        assert!(p.ok, "{c}x{h}x{w}: {:?}", p.violations);
+        assert_eq!(
+            nps_of(&p, "l0"),
+            nps,
+            "{c} x {h} x {w}, {k}x{k}, {bits} bits"
+        );
+    }
+    // The vendor's `mem_info.input_size` where the rows are not cut (one part, or parts of
+    // whole columns): 10 x 10 over 1, 2, 3, 5, 9 channels at 4 bits (a column's channels
+    // round up to 4 B), 8 x 10 x 10 at 1 and 2 bits, and 64 x 24 x 100 at 3x3 in two parts of
+    // 50 columns plus one of halo.
+    let input_bytes = |c: usize, h: usize, w: usize, k: usize, bits: u32| {
+        let p = probe(
+            &format!("spi-{c}-{h}-{w}-{k}-{bits}"),
+            (c, h, w, bits, false),
+            &[("conv", 8, k, 1, "same", "", 4, 4)],
+            AkidaMode::Minimal,
+        );
+        let l = p.layers.iter().find(|l| l.name == "l0").unwrap();
+        l.np_input_bytes
+    };
+    for (c, h, w, k, bits, bytes) in [
+        (1, 10, 10, 1, 4, 80),
+        (2, 10, 10, 1, 4, 120),
+        (3, 10, 10, 1, 4, 160),
+        (5, 10, 10, 1, 4, 280),
+        (9, 10, 10, 1, 4, 480),
+        (8, 10, 10, 1, 1, 160),
+        (8, 8, 10, 1, 1, 80),
+        (8, 10, 10, 1, 2, 240),
+        (64, 24, 100, 3, 4, 39_168),
+    ] {
+        assert_eq!(
+            input_bytes(c, h, w, k, bits),
+            Some(bytes),
+            "{c} x {h} x {w}, {k}x{k}, {bits} bits"
+        );
     }
 }
 
