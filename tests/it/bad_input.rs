@@ -1,6 +1,6 @@
 //! Bad chip files, bad models, bad weights: each a clear error with exit 2, never a panic.
 
-use crate::common::{neurochip, root, tempdir, write};
+use crate::common::{neurochip, npy_f32, root, tempdir, write};
 use std::path::Path;
 
 fn speck_text() -> String {
@@ -217,29 +217,6 @@ fn bad_model_keys_and_references() {
     assert!(err.contains("threshold"), "{err}");
     let err = model_error("empty", HEAD);
     assert!(err.contains("no layers"), "{err}");
-}
-
-/// A minimal `.npy` (version 1.0, little-endian f32) written by hand, so that the test
-/// does not share code with the reader.
-fn npy_f32(shape: &[usize], data: &[f32]) -> Vec<u8> {
-    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-    let shape_txt = if dims.len() == 1 {
-        format!("({},)", dims[0])
-    } else {
-        format!("({})", dims.join(", "))
-    };
-    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape_txt}, }}");
-    while (10 + header.len() + 1) % 64 != 0 {
-        header.push(' ');
-    }
-    header.push('\n');
-    let mut out = b"\x93NUMPY\x01\x00".to_vec();
-    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
-    out.extend_from_slice(header.as_bytes());
-    for v in data {
-        out.extend_from_slice(&v.to_le_bytes());
-    }
-    out
 }
 
 fn weight_model(dir: &Path, weights: &str) -> std::path::PathBuf {

@@ -9,28 +9,7 @@ use std::path::Path;
 
 use serde_json::Value;
 
-use crate::common::{neurochip, npy_u8, root, tempdir};
-
-/// A `float32` `.npy` file of `shape`.
-fn npy_f32(shape: &[usize], data: &[f32]) -> Vec<u8> {
-    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-    let comma = if shape.len() == 1 { "," } else { "" };
-    let mut header = format!(
-        "{{'descr': '<f4', 'fortran_order': False, 'shape': ({}{comma}), }}",
-        dims.join(", ")
-    );
-    while (10 + header.len() + 1) % 64 != 0 {
-        header.push(' ');
-    }
-    header.push('\n');
-    let mut out = b"\x93NUMPY\x01\x00".to_vec();
-    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
-    out.extend_from_slice(header.as_bytes());
-    for v in data {
-        out.extend_from_slice(&v.to_le_bytes());
-    }
-    out
-}
+use crate::common::{neurochip, npy_f32, npy_u8, root, tempdir};
 
 fn ints(v: &Value) -> Vec<i64> {
     v.as_array()
